@@ -1,0 +1,129 @@
+r"""The two-link planar manipulator: eqs (1)-(11) and (65)-(73).
+
+Everything is written out for the 2x2 case (closed-form inverses, trigonometry of
+``q2 - q1`` from the angle-sum identities) so that one evaluation costs four
+transcendental calls: ``sin, cos`` of ``q1`` and ``q2``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._params import Params
+
+
+class Trig(NamedTuple):
+    """Trigonometric terms of a configuration (all scalars, dimensionless)."""
+
+    s1: jnp.ndarray  # sin q1
+    c1: jnp.ndarray  # cos q1
+    s2: jnp.ndarray  # sin q2
+    c2: jnp.ndarray  # cos q2
+    s21: jnp.ndarray  # sin(q2 - q1)
+    c21: jnp.ndarray  # cos(q2 - q1)
+
+
+def trig(q1, q2) -> Trig:
+    s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
+    return Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
+
+
+def forward_kinematics(p: Params, tr: Trig):
+    """Eq (72): tool position ``(c_tau, c_n)`` [m] from absolute joint angles."""
+    return p.l1 * tr.c1 + p.l2 * tr.c2, p.l1 * tr.s1 + p.l2 * tr.s2
+
+
+def jacobian(p: Params, tr: Trig):
+    """Eq (73): ``J = [[-l1 s1, -l2 s2], [l1 c1, l2 c2]]`` as a tuple ``(J11, J12, J21, J22)``."""
+    return -p.l1 * tr.s1, -p.l2 * tr.s2, p.l1 * tr.c1, p.l2 * tr.c2
+
+
+def jac_det(p: Params, tr: Trig):
+    """``det J = l1 l2 sin(q2 - q1)`` [m^2]; zero at the stretched or folded arm."""
+    return p.l1 * p.l2 * tr.s21
+
+
+def jac_solve(p: Params, tr: Trig, v1, v2):
+    """``J^-1 v``: joint rates [rad/s] for a Cartesian velocity ``v`` [m/s] (eq 7)."""
+    inv_det = 1.0 / jac_det(p, tr)
+    return (p.l2 * tr.c2 * v1 + p.l2 * tr.s2 * v2) * inv_det, -(p.l1 * tr.c1 * v1 + p.l1 * tr.s1 * v2) * inv_det
+
+
+def jac_dot_times(p: Params, tr: Trig, w1, w2, z1, z2):
+    """``J'(q, q') z`` for joint rates ``w = q'`` (the ``J' q'`` term of eq 5 when ``z = w``)."""
+    return (
+        -p.l1 * tr.c1 * w1 * z1 - p.l2 * tr.c2 * w2 * z2,
+        -p.l1 * tr.s1 * w1 * z1 - p.l2 * tr.s2 * w2 * z2,
+    )
+
+
+def mass_matrix(p: Params, tr: Trig):
+    """Eq (65): ``M(q)`` as ``(M11, M12, M22)`` [kg m^2] (symmetric)."""
+    return p.a1, p.a2 * tr.c21, p.a3
+
+
+def mass_solve(p: Params, tr: Trig, b1, b2):
+    """``M(q)^-1 b`` by the closed-form 2x2 inverse."""
+    m11, m12, m22 = mass_matrix(p, tr)
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    return (m22 * b1 - m12 * b2) * inv_det, (m11 * b2 - m12 * b1) * inv_det
+
+
+def coriolis_times(p: Params, tr: Trig, w1, w2, z1, z2):
+    """Eq (66): ``C(q, q') z`` with ``C = [[0, -a2 s21 w2], [a2 s21 w1, 0]]`` [N m]."""
+    return -p.a2 * tr.s21 * w2 * z2, p.a2 * tr.s21 * w1 * z1
+
+
+def viscous(p: Params, w1, w2):
+    """Eq (67): ``F(q') = [a4 q1', a5 q2']`` [N m]."""
+    return p.a4 * w1, p.a5 * w2
+
+
+def gravity(p: Params, tr: Trig):
+    """Eq (68): ``G(q) = [a6 cos q1, a7 cos q2]`` [N m]."""
+    return p.a6 * tr.c1, p.a7 * tr.c2
+
+
+def cartesian_inertia(p: Params, tr: Trig):
+    """Eq (10): ``A = J^-T M J^-1`` as ``(A11, A12, A22)`` [kg]."""
+    # A = (J M^-1 J^T)^-1
+    j11, j12, j21, j22 = jacobian(p, tr)
+    x11, x21 = mass_solve(p, tr, j11, j12)  # M^-1 J^T, first column
+    x12, x22 = mass_solve(p, tr, j21, j22)  # second column
+    g11 = j11 * x11 + j12 * x21
+    g12 = j11 * x12 + j12 * x22
+    g22 = j21 * x12 + j22 * x22
+    inv = 1.0 / (g11 * g22 - g12 * g12)
+    return g22 * inv, -g12 * inv, g11 * inv
+
+
+def normal_effective_mass(p: Params, tr: Trig):
+    """``1 / (J M^-1 J^T)_22`` [kg]: the inertia of the normal loop while the tangential
+    error dynamics are enforced (row 2 of eq 31 after eliminating row 1)."""
+    j11, j12, j21, j22 = jacobian(p, tr)
+    x12, x22 = mass_solve(p, tr, j21, j22)
+    return 1.0 / (j21 * x12 + j22 * x22)
+
+
+def inverse_kinematics(p: Params, x, y):
+    """Elbow configuration ``q = (q1, q2)`` [rad] reaching ``(x, y)`` with ``q1 > q2``.
+
+    For Table 1's start ``(0.22, 0)`` with ``l1 = l2 = 0.22`` this is
+    ``(pi/3, -pi/3)`` (MODEL_NOTES section 2).
+    """
+    r2 = x * x + y * y
+    r = jnp.sqrt(r2)
+    cos_a = (p.l1 * p.l1 + r2 - p.l2 * p.l2) / (2.0 * p.l1 * r)
+    q1 = jnp.arctan2(y, x) + jnp.arccos(jnp.clip(cos_a, -1.0, 1.0))
+    q2 = jnp.arctan2(y - p.l1 * jnp.sin(q1), x - p.l1 * jnp.cos(q1))
+    return q1, q2
+
+
+def reachable(p: Params, x, y) -> np.ndarray:
+    """Whether ``(x, y)`` lies strictly inside the annulus the arm reaches (numpy)."""
+    r = np.hypot(np.asarray(x), np.asarray(y))
+    l1, l2 = np.asarray(p.l1), np.asarray(p.l2)
+    return (r < l1 + l2) & (r > np.abs(l1 - l2))

@@ -1,0 +1,263 @@
+r"""Parameters of the plant, the environment, the trajectory and the controller.
+
+One frozen dataclass, registered as a pytree: every number is an array leaf, so a
+gain can be changed, swept with ``vmap`` or differentiated without recompiling.
+The only static (shape- and code-deciding) field is ``profile``, the kind of
+surface defect.
+
+Sign conventions (MODEL_NOTES section 1, written down once here):
+
+- Axes are those of eq (72): ``c_tau = x`` along the path, ``c_n = y`` normal to
+  the nominal surface ``c_n_nom = 0``; joint angles are absolute.
+- The real surface lies at ``c_n = s(c_tau) = h * profile(c_tau)``. ``h < 0`` lowers
+  it: a cavity (section 5.1 writes ``h1 = -0.005``; section 5.2 writes ``0.005`` for
+  the same 5 mm cavity, so its value is entered here as ``-0.005``).
+- Eq (57): in contact ``F_en = k_e (c_n - s) <= 0``; the tool presses along ``-y``
+  and Table 1's ``F_e1max = -10 N`` is a press. Out of contact ``F_en = 0``.
+- Friction opposes the tangential velocity with magnitude ``mu |F_en|``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PROFILES = ("step", "uniform", "cavity", "ramp", "sine")
+
+# field -> (unit, rule) ; rule is one of "any", "pos" (> 0), "nonneg" (>= 0)
+_FIELDS: dict[str, tuple[str, str]] = {
+    # plant, eqs (65)-(71), section 5.2
+    "a1": ("kg m^2", "pos"),
+    "a2": ("kg m^2", "nonneg"),
+    "a3": ("kg m^2", "pos"),
+    "a4": ("N m s", "nonneg"),
+    "a5": ("N m s", "nonneg"),
+    "a6": ("N m", "any"),
+    "a7": ("N m", "any"),
+    "l1": ("m", "pos"),
+    "l2": ("m", "pos"),
+    "mu": ("-", "nonneg"),
+    # environment, eqs (13), (57), (74)
+    "k_e": ("N/m", "pos"),
+    "h": ("m", "any"),
+    "x_defect": ("m", "any"),
+    "w_edge": ("m", "pos"),
+    "L_defect": ("m", "pos"),
+    # controller, eqs (22)-(30)
+    "k_P": ("1/s^2", "pos"),
+    "k_V": ("1/s", "pos"),
+    "k_FP": ("-", "pos"),
+    "k_FV": ("s", "nonneg"),
+    "k_k": ("N/m", "nonneg"),
+    "k_c": ("kg/s", "pos"),
+    "w_f": ("rad/s", "pos"),
+    "zeta_f": ("-", "pos"),
+    # force demand, eq (28) and Table 1
+    "F_end": ("N", "any"),
+    # desired trajectory, eq (77) and Table 1
+    "v_max": ("m/s", "nonneg"),
+    "w_tau": ("1/s", "pos"),
+    "c0": ("m", "any"),
+    "t_c1": ("s", "any"),
+    "t_c2": ("s", "any"),
+    "t_c3": ("s", "any"),
+    "t_c4": ("s", "any"),
+    # smoothing of the non-smooth terms (0 = exact model)
+    "eps_contact": ("m", "nonneg"),
+    "eps_friction": ("m/s", "nonneg"),
+}
+
+ARRAY_FIELDS: tuple[str, ...] = tuple(_FIELDS)
+UNITS: dict[str, str] = {k: u for k, (u, _) in _FIELDS.items()}
+FIELDS: tuple[str, ...] = ARRAY_FIELDS + ("profile",)
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def suggest(name: str, choices=FIELDS) -> str:
+    close = difflib.get_close_matches(name, choices, n=3, cutoff=0.5)
+    return f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    r"""All parameters of the closed loop (SI units; paper symbols).
+
+    Plant (eqs 65-71, section 5.2): ``a1, a3`` inertia terms [kg m^2], ``a2`` coupling
+    inertia [kg m^2], ``a4, a5`` viscous friction [N m s], ``a6, a7`` gravity terms
+    [N m], ``l1, l2`` link lengths [m], ``mu`` dry friction coefficient [-] (eq 74).
+
+    Environment (eqs 13, 57): ``k_e`` stiffness [N/m]; ``h`` signed offset of the real
+    surface from the nominal one inside the defect [m] (``h < 0``: cavity);
+    ``x_defect`` where the defect starts along the path [m]; ``w_edge`` width scale of
+    its smooth edges [m]; ``L_defect`` length of a finite cavity or ramp, or the
+    wavelength of the waviness [m]. ``profile`` (static) picks the shape, one of
+    ``"step"`` (the paper's cavity, eq 57 with constant ``h`` past ``x_defect``),
+    ``"uniform"`` (``h`` everywhere: the closed forms' setting), ``"cavity"`` (finite
+    length), ``"ramp"`` and ``"sine"`` (waviness); see ``cfc_jax.surface``.
+
+    Controller (eqs 22-30): ``k_P`` [1/s^2], ``k_V`` [1/s] tangential PD gains;
+    ``k_FP`` [-], ``k_FV`` [s] force gains (eq 27); ``k_k`` [N/m], ``k_c`` [kg/s]
+    virtual spring and damper (eq 29); ``w_f`` [rad/s] and ``zeta_f`` [-] cutoff and
+    damping of the second-order force filter that estimates ``F_en'`` and ``F_en''``
+    in the full model.
+
+    Demand and trajectory (eq 77, Table 1): ``F_end`` [N] (negative presses), ``v_max``
+    [m/s], ``w_tau`` [1/s], ``c0`` [m], ``t_c1..t_c4`` [s].
+
+    Smoothing (for gradients; ``0`` is the exact model): ``eps_contact`` [m] replaces
+    ``min(d, 0)`` in the contact law by ``-eps softplus(-d/eps)``; ``eps_friction``
+    [m/s] replaces ``sign(v)`` by ``tanh(v/eps)``.
+
+    Construct with keywords; floats become arrays. With concrete values the
+    constructor validates (``ValueError`` naming the field). ``replace(**fields)``
+    returns a new validated instance.
+    """
+
+    a1: Any = 0.036
+    a2: Any = 6e-5
+    a3: Any = 0.031
+    a4: Any = 0.54
+    a5: Any = 0.51
+    a6: Any = 0.05
+    a7: Any = 0.025
+    l1: Any = 0.22
+    l2: Any = 0.22
+    mu: Any = 0.04
+    k_e: Any = 1000.0
+    h: Any = -0.005
+    x_defect: Any = 0.28
+    w_edge: Any = 1e-3
+    L_defect: Any = 0.05
+    k_P: Any = 50.0
+    k_V: Any = 1.0
+    k_FP: Any = 1.0
+    k_FV: Any = 0.01
+    k_k: Any = 24000.0
+    k_c: Any = 500.0
+    w_f: Any = 2000.0
+    zeta_f: Any = 1.0
+    F_end: Any = -10.0
+    v_max: Any = 0.03
+    w_tau: Any = 5.0
+    c0: Any = 0.22
+    t_c1: Any = 2.0
+    t_c2: Any = 7.0
+    t_c3: Any = 8.0
+    t_c4: Any = 8.0
+    eps_contact: Any = 0.0
+    eps_friction: Any = 0.0
+    profile: str = "step"
+
+    def __post_init__(self):
+        if self.profile not in PROFILES:
+            raise ValueError(
+                f"profile={self.profile!r} is not one of {PROFILES}." + suggest(str(self.profile), PROFILES)
+            )
+        for name in ARRAY_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, (bool, str)) or value is None:
+                raise ValueError(f"Params.{name} must be a number or an array, got {value!r}.")
+            if _is_concrete(value):
+                try:
+                    arr = np.asarray(value, dtype=float)
+                except (TypeError, ValueError):
+                    raise ValueError(f"Params.{name} must be a number or an array, got {value!r}.") from None
+                _check(name, arr)
+                value = jnp.asarray(value, dtype=jnp.result_type(float))
+            object.__setattr__(self, name, value)
+        _check_joint(self)
+
+    def replace(self, **fields) -> Params:
+        """A copy with ``fields`` changed (validated like the constructor)."""
+        unknown = [k for k in fields if k not in FIELDS]
+        if unknown:
+            raise ValueError(f"Params has no field {unknown[0]!r}." + suggest(unknown[0]))
+        return dataclasses.replace(self, **fields)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in FIELDS}
+
+
+def _check(name: str, arr: np.ndarray) -> None:
+    unit, rule = _FIELDS[name]
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"Params.{name} must be finite, got {arr}.")
+    if rule == "pos" and not np.all(arr > 0):
+        why = " (eq 53 divides by it)" if name == "k_c" else ""
+        raise ValueError(f"Params.{name} [{unit}] must be > 0{why}, got {arr}.")
+    if rule == "nonneg" and not np.all(arr >= 0):
+        raise ValueError(f"Params.{name} [{unit}] must be >= 0, got {arr}.")
+
+
+def _check_joint(p: Params) -> None:
+    a1, a2, a3 = p.a1, p.a2, p.a3
+    if all(_is_concrete(v) for v in (a1, a2, a3)):
+        if not np.all(np.asarray(a1) * np.asarray(a3) > np.asarray(a2) ** 2):
+            raise ValueError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
+
+
+def _flatten_with_keys(p: Params):
+    children = tuple((jax.tree_util.GetAttrKey(k), getattr(p, k)) for k in ARRAY_FIELDS)
+    return children, p.profile
+
+
+def _unflatten(profile: str, children) -> Params:
+    # Bypass __init__: JAX rebuilds pytrees with tracers, None or in_axes ints as leaves.
+    p = object.__new__(Params)
+    for k, v in zip(ARRAY_FIELDS, children):
+        object.__setattr__(p, k, v)
+    object.__setattr__(p, "profile", profile)
+    return p
+
+
+jax.tree_util.register_pytree_with_keys(
+    Params, _flatten_with_keys, _unflatten, lambda p: (tuple(getattr(p, k) for k in ARRAY_FIELDS), p.profile)
+)
+
+
+def paper_params(**overrides) -> Params:
+    """Section 5.2 (the Fig 14 run), with the nonlinear plant.
+
+    Sources: ``a1..a7, l1, l2, mu``: section 5.2. ``k_e = 1000``, ``k_P = 50``,
+    ``k_V = 1``, ``k_FP = 1``, ``k_FV = 0.01``: section 5.1 (5.2 names no others).
+    ``k_k = 24000``, ``k_c = 500``: section 5.2. ``h = -0.005`` m: the 5 mm cavity of
+    section 5.2 in this package's sign convention (``h < 0`` lowers the surface),
+    starting at ``x_defect = 0.28`` m (section 5.2). Trajectory and ``F_end = -10``:
+    Table 1. Chosen here: ``w_edge = 1 mm`` (the paper gives no edge shape), the force
+    filter ``w_f = 2000 rad/s``, ``zeta_f = 1`` (critically damped; the paper asks for
+    a filter but gives none), ``L_defect = 0.05`` m (unused by the step profile).
+    """
+    return Params(**overrides)
+
+
+def case_study_params(**overrides) -> Params:
+    """Section 5.1 (Figs 10-12): the linear case studies.
+
+    Sources: ``k_e = 1000``, ``h = -0.005``, ``k_P = 50``, ``k_V = 1``, ``k_FP = 1``,
+    ``k_FV = 0.01``: section 5.1. ``k_c = 50``: Fig 10. ``k_k = 500``: Fig 11 (and
+    the middle value of Fig 10). The rest as in ``paper_params``.
+    """
+    base = dict(k_k=500.0, k_c=50.0)
+    base.update(overrides)
+    return Params(**base)
+
+
+def xi_0(p: Params):
+    """Environment deformation under the demanded force, ``xi_0 = F_end / k_e`` [m] (eq 30)."""
+    return p.F_end / p.k_e
+
+
+def _finite_float(x) -> float:
+    v = float(x)
+    if not math.isfinite(v):
+        raise ValueError(f"expected a finite number, got {x!r}")
+    return v

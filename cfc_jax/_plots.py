@@ -1,0 +1,60 @@
+"""Figures of a rollout in the layout of the paper's Fig 14 (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _robust_ylim(ax, t, y, t_skip=0.3):
+    # The press at t = 0 spikes some signals by 100x; scale to what follows it.
+    if y is None or t[-1] <= 2 * t_skip:
+        return
+    tail = np.asarray(y)[t > t_skip]
+    lo, hi = np.nanmin(tail), np.nanmax(tail)
+    if np.isfinite(lo) and np.isfinite(hi):
+        pad = 0.1 * max(hi - lo, 1e-9)
+        ax.set_ylim(lo - pad, hi + pad)
+
+
+def fig14(full, reduced=None, path=None, title="Section 5.2: combined force control"):
+    """Panels a-f of Fig 14 from a full-model ``Rollout``, with the reduced model's
+    curves overlaid (dashed) where given. Writes ``path`` (PNG) if given; returns the figure."""
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True, constrained_layout=True)
+    t = np.asarray(full.t)
+    panels = [
+        ("a) model-based control $u_m$ [N]", lambda r: np.asarray(r.u_m) if r.u_m is not None else None, ["$u_{m1}$", "$u_{m2}$"]),
+        ("b) friction compensation $F_{et}$ [N]", lambda r: r.F_et, None),
+        ("c) strategy 1: $U_n$ [N]", lambda r: r.U_n, None),
+        ("d) strategy 2: $U_v$ [N]", lambda r: r.U_v, None),
+        ("e) normal force $F_{en}$ [N]", lambda r: r.F_en, None),
+        ("f) normal position $c_n$ [m]", lambda r: r.c_n, None),
+    ]
+    for ax, (label, get, names) in zip(axes.flat, panels):
+        y = get(full)
+        if y is not None:
+            y = np.asarray(y)
+            if y.ndim == 2:
+                for k in range(y.shape[1]):
+                    ax.plot(t, y[:, k], label=f"full {names[k]}")
+            else:
+                ax.plot(t, y, label="full model")
+        if reduced is not None:
+            yr = get(reduced)
+            if yr is not None and np.ndim(yr) == 1:
+                ax.plot(np.asarray(reduced.t), np.asarray(yr), "--", label="reduced model")
+        if label.startswith("f)"):
+            ax.plot(t, np.asarray(full.surface), ":", color="k", label="real surface")
+        _robust_ylim(ax, t, y)
+        ax.set_title(label, loc="left", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig

@@ -72,11 +72,12 @@ def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     x0 = _closed_loop.initial_state(p, model)
+    dtype = jnp.result_type(float)
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
 
     def one_step(carry, _):
         x, bad, t_bad, i = carry
-        t = i * dt
+        t = i.astype(dtype) * dt
         x_new = step(f, t, x, dt)
         newly = ~_healthy(x_new) & ~bad
         t_bad = jnp.where(newly, t + dt, t_bad)
@@ -93,7 +94,6 @@ def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_
         saved = jax.tree_util.tree_map(lambda v: jnp.where(bad, jnp.nan, v), x)
         return carry, saved
 
-    dtype = jnp.result_type(float)
     init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32))
     (_, bad, t_bad, _), xs = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)

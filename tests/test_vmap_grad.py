@@ -1,0 +1,82 @@
+"""vmap over parameter sets, no recompilation, and gradients against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfc_jax
+from cfc_jax._rollout import _run
+
+
+def _cost(r):
+    # time mean of a weighted force and position error (issue 4's tracking cost)
+    return jnp.mean(r.F_err**2 + 1e6 * r.xi**2)
+
+
+def test_vmap_equals_single_runs():
+    # the tool starts moving at once (t_c1 = 0) and enters a 2 cm cavity at t ~ 0.3 s
+    p = cfc_jax.case_study_params(h=-0.02, x_defect=0.235, t_c1=0.0, t_c2=5.0)
+    k_k = jnp.array([0.0, 100.0, 500.0, 1000.0, 3000.0, 8000.0, 20000.0, 50000.0])
+    k_FP = jnp.linspace(0.5, 2.0, 8)
+    run = lambda kk, kf: cfc_jax.simulate(p.replace(k_k=kk, k_FP=kf), t_final=1.0, dt=1e-3)  # noqa: E731
+    batch = jax.vmap(run)(k_k, k_FP)
+    assert batch.xi.shape == (8, 1001)
+    lost = 0
+    for i in range(8):
+        single = cfc_jax.simulate(p.replace(k_k=k_k[i], k_FP=k_FP[i]), t_final=1.0, dt=1e-3)
+        for name in ("xi", "F_en", "U_n", "U_v", "in_contact"):
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-12, atol=1e-14)
+        lost += int(not bool(single.in_contact[-1]))
+    assert 0 < lost < 8  # the batch mixes contact kept and lost
+
+
+def test_no_recompile_for_new_values():
+    p = cfc_jax.case_study_params()
+    cfc_jax.simulate(p, t_final=0.2, dt=1e-3)
+    n = _run._cache_size()
+    for k in (10.0, 700.0, 9000.0):
+        r = cfc_jax.simulate(p.replace(k_k=k, k_c=k / 10, h=-k * 1e-6), t_final=0.2, dt=1e-3)
+    assert _run._cache_size() == n
+    assert np.isfinite(float(r.xi[-1]))
+
+
+def _fd_check(model, p, t_final, dt):
+    def loss(theta):
+        q = p.replace(k_k=theta[0], k_c=theta[1])
+        return _cost(cfc_jax.simulate(q, model, t_final=t_final, dt=dt, save_every=5))
+
+    theta = jnp.array([float(p.k_k), float(p.k_c)])
+    g = jax.grad(loss)(theta)
+    fd = []
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(theta[i] * 1e-5)
+        fd.append((loss(theta + e) - loss(theta - e)) / (2 * e[i]))
+    np.testing.assert_allclose(g, np.array(fd), rtol=1e-5)
+    return g
+
+
+def test_grad_matches_finite_differences_reduced():
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.012, k_k=600.0, k_c=60.0, eps_contact=1e-4)
+    g = _fd_check("reduced", p, 1.0, 1e-3)
+    assert np.all(np.abs(g) > 0)
+
+
+def test_grad_matches_finite_differences_full():
+    p = cfc_jax.paper_params(profile="uniform", h=-0.003, k_k=3000.0, k_c=300.0, eps_contact=1e-5, eps_friction=1e-3)
+    _fd_check("full", p, 0.15, 1e-4)
+
+
+@pytest.mark.parametrize("model", ["reduced", "full"])
+def test_grad_finite_with_exact_model_across_contact_loss(model):
+    # Fig 12's 5 cm cavity with k_k = 500: contact is lost inside the defect.
+    p = cfc_jax.paper_params(h=-0.05, k_k=500.0, k_c=100.0, x_defect=0.235, t_c1=0.0, t_c2=5.0)
+    r = cfc_jax.simulate(p, model, t_final=0.6, save_every=10)
+    assert np.asarray(r.in_contact).any() and not np.asarray(r.in_contact)[-1]
+
+    def loss(theta):
+        q = p.replace(k_k=theta[0], k_c=theta[1])
+        return _cost(cfc_jax.simulate(q, model, t_final=0.6, save_every=10))
+
+    g = jax.grad(loss)(jnp.array([500.0, 100.0]))
+    assert np.all(np.isfinite(g)) and np.any(g != 0)

@@ -1,0 +1,111 @@
+"""Bad input fails at construction with a message naming the field; divergence is flagged."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfc_jax
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("k_e", float("nan"), "k_e must be finite"),
+        ("h", float("inf"), "h must be finite"),
+        ("k_e", 0.0, r"k_e \[N/m\] must be > 0"),
+        ("a1", -0.1, r"a1 \[kg m\^2\] must be > 0"),
+        ("a3", 0.0, "a3"),
+        ("l2", -0.2, "l2"),
+        ("k_c", 0.0, r"k_c \[kg/s\] must be > 0 \(eq 53 divides by it\)"),
+        ("k_c", -5.0, "k_c"),
+        ("k_k", -1.0, r"k_k \[N/m\] must be >= 0"),
+        ("mu", -0.1, "mu"),
+        ("w_f", 0.0, "w_f"),
+        ("k_e", "stiff", "k_e must be a number"),
+        ("k_k", None, "k_k must be a number"),
+    ],
+)
+def test_invalid_field_raises(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        cfc_jax.Params(**{field: value})
+    with pytest.raises(ValueError, match=match):
+        cfc_jax.paper_params().replace(**{field: value})
+
+
+def test_batched_concrete_values_are_validated():
+    with pytest.raises(ValueError, match="k_c"):
+        cfc_jax.Params(k_c=np.array([10.0, 0.0, 5.0]))
+
+
+def test_inertia_matrix_must_be_positive_definite():
+    with pytest.raises(ValueError, match="a1 a3 > a2"):
+        cfc_jax.Params(a2=0.05)
+
+
+def test_unknown_field_and_profile_suggest_names():
+    with pytest.raises(ValueError, match="no field 'kk'.*'k_k'"):
+        cfc_jax.paper_params().replace(kk=1.0)
+    with pytest.raises(ValueError, match="'ramp'"):
+        cfc_jax.Params(profile="rampp")
+
+
+def test_simulate_refuses_unstable_step():
+    p = cfc_jax.paper_params()
+    bound, (lam, _) = cfc_jax.max_stable_dt(p, "full")
+    assert 1e-4 < bound < 1e-3
+    with pytest.raises(ValueError, match=r"rk4 stability bound dt_max=.* s"):
+        cfc_jax.simulate(p, "full", t_final=0.01, dt=2 * bound)
+    # the bound is real: just above it a run diverges, just below it does not
+    hi = cfc_jax.simulate(p, "full", t_final=0.5, dt=1.3 * bound, check_stability=False)
+    lo = cfc_jax.simulate(p, "full", t_final=0.5, dt=0.9 * bound)
+    assert bool(hi.diverged) and not bool(lo.diverged)
+    # reduced model: off contact -k_k / k_c (eq 53), in contact -(k_FP k_e + k_k) / (k_FV k_e + k_c)
+    for q, lam_expected, label in [
+        (cfc_jax.case_study_params(k_k=1e6, k_c=10.0), -1e5, "normal, off contact"),
+        (cfc_jax.case_study_params(k_e=1e7, k_FV=0.0, k_k=100.0, k_c=10.0), -(1e7 + 100.0) / 10.0, "normal, in contact"),
+    ]:
+        b, (lam, lab) = cfc_jax.max_stable_dt(q, "reduced")
+        assert lam.real == pytest.approx(lam_expected) and lab.startswith(label)
+        assert b == pytest.approx(2.785 / abs(lam.real), rel=1e-3)  # RK4's real-axis limit
+        with pytest.raises(ValueError, match=label):
+            cfc_jax.simulate(q, "reduced", t_final=0.01, dt=1.5 * b)
+        assert float(cfc_jax.simulate(q, "reduced", t_final=0.01).t[1]) < b  # the default dt obeys it
+
+
+def test_bad_call_arguments():
+    p = cfc_jax.paper_params()
+    with pytest.raises(ValueError, match="model must be one of"):
+        cfc_jax.simulate(p, "fulll")
+    with pytest.raises(ValueError, match="integrator"):
+        cfc_jax.simulate(p, integrator="rk45")
+    with pytest.raises(ValueError, match="dt must be"):
+        cfc_jax.simulate(p, dt=-1.0)
+    with pytest.raises(ValueError, match="t_final"):
+        cfc_jax.simulate(p, t_final=float("nan"))
+
+
+def test_diverging_sample_in_a_batch_is_flagged_and_isolated():
+    # One force-filter cutoff far beyond what dt = 1e-4 can integrate: that sample diverges.
+    p = cfc_jax.paper_params()
+    w_f = jnp.array([2000.0, 3000.0, 1e5, 1000.0])
+    run = lambda k: cfc_jax.simulate(p.replace(w_f=k), "full", t_final=0.3, dt=1e-4, save_every=10)  # noqa: E731
+    batch = jax.vmap(run)(w_f)
+    assert batch.diverged.tolist() == [False, False, True, False]
+    t_bad = float(batch.t_diverged[2])
+    assert 0 < t_bad < 0.3 and np.isinf(np.asarray(batch.t_diverged)[[0, 1, 3]]).all()
+    after = np.asarray(batch.t[2]) >= t_bad
+    assert np.isnan(np.asarray(batch.F_en[2])[after]).all()
+    before = np.asarray(batch.t[2]) < t_bad - 1e-3
+    assert np.isfinite(np.asarray(batch.F_en[2])[before]).all()
+    assert np.nanmax(np.abs(np.asarray(batch.F_en[2]))) < 1e12  # NaN, not huge
+    for i in (0, 1, 3):  # neighbours unaffected
+        single = cfc_jax.simulate(p.replace(w_f=w_f[i]), "full", t_final=0.3, dt=1e-4, save_every=10)
+        np.testing.assert_allclose(batch.F_en[i], single.F_en, rtol=1e-12, atol=1e-12)
+    # and a gradient through the whole batch stays finite for the healthy samples
+    def loss(k):
+        r = run(k)
+        return jnp.where(r.diverged, 0.0, jnp.nan_to_num(jnp.mean(r.F_err**2)))
+
+    g = jax.vmap(jax.grad(loss))(w_f)
+    assert np.isfinite(np.asarray(g)).all()

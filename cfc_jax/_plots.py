@@ -48,7 +48,10 @@ def fig14(full, reduced=None, path=None, title="Section 5.2: combined force cont
                 ax.plot(np.asarray(reduced.t), np.asarray(yr), "--", label="reduced model")
         if label.startswith("f)"):
             ax.plot(t, np.asarray(full.surface), ":", color="k", label="real surface")
+            y = np.concatenate([np.asarray(y), np.asarray(full.surface)])
+            t = np.concatenate([t, t])
         _robust_ylim(ax, t, y)
+        t = np.asarray(full.t)
         ax.set_title(label, loc="left", fontsize=10)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)

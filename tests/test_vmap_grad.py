@@ -80,3 +80,34 @@ def test_grad_finite_with_exact_model_across_contact_loss(model):
 
     g = jax.grad(loss)(jnp.array([500.0, 100.0]))
     assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
+@pytest.mark.parametrize("profile", ["step", "cavity", "ramp", "sine"])
+def test_profiles_differentiable_in_their_parameters(profile):
+    # the tool crosses the defect start at t ~ 0.3 s (t_c1 = 0)
+    p = cfc_jax.case_study_params(profile=profile, h=-0.004, x_defect=0.235, L_defect=0.01, w_edge=2e-3,
+                                  t_c1=0.0, t_c2=5.0, eps_contact=1e-4)
+
+    def loss(theta):
+        q = p.replace(h=theta[0], x_defect=theta[1], w_edge=theta[2])
+        return _cost(cfc_jax.simulate(q, t_final=0.8, dt=1e-3, save_every=4))
+
+    theta = jnp.array([-0.004, 0.235, 2e-3])
+    g = jax.grad(loss)(theta)
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(abs(theta[i]) * 1e-5)
+        fd = (loss(theta + e) - loss(theta - e)) / (2 * e[i])
+        np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9 * abs(float(fd)) + 1e-12)
+    assert g[0] != 0
+
+
+def test_smoothing_tends_to_the_exact_model():
+    # contact lost and regained over a finite cavity; errors shrink with eps_contact
+    p = cfc_jax.case_study_params(profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235, t_c1=0.0, t_c2=5.0)
+    exact = cfc_jax.simulate(p, t_final=2.0, dt=5e-4)
+    errs = []
+    for eps in (1e-3, 1e-4, 1e-5):
+        r = cfc_jax.simulate(p.replace(eps_contact=eps, eps_friction=eps), t_final=2.0, dt=5e-4)
+        errs.append(float(jnp.max(jnp.abs(r.F_en - exact.F_en))))
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 1e-2 * abs(float(p.F_end))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 from typing import Any
 
 import jax
@@ -254,10 +253,3 @@ def case_study_params(**overrides) -> Params:
 def xi_0(p: Params):
     """Environment deformation under the demanded force, ``xi_0 = F_end / k_e`` [m] (eq 30)."""
     return p.F_end / p.k_e
-
-
-def _finite_float(x) -> float:
-    v = float(x)
-    if not math.isfinite(v):
-        raise ValueError(f"expected a finite number, got {x!r}")
-    return v

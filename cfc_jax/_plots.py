@@ -26,7 +26,7 @@ def fig14(full, reduced=None, path=None, title="Section 5.2: combined force cont
     fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True, constrained_layout=True)
     t = np.asarray(full.t)
     panels = [
-        ("a) model-based control $u_m$ [N]", lambda r: np.asarray(r.u_m) if r.u_m is not None else None, ["$u_{m1}$", "$u_{m2}$"]),
+        ("a) model-based control $u_m$ [N]", lambda r: r.u_m, ["$u_{m1}$", "$u_{m2}$"]),
         ("b) friction compensation $F_{et}$ [N]", lambda r: r.F_et, None),
         ("c) strategy 1: $U_n$ [N]", lambda r: r.U_n, None),
         ("d) strategy 2: $U_v$ [N]", lambda r: r.U_v, None),

@@ -4,10 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import rel
 
 import cfc_jax
-from cfc_jax import _closed_loop, _manipulator as man
+from cfc_jax import _closed_loop
+from cfc_jax import _manipulator as man
 
 
 @pytest.fixture(scope="module")

@@ -113,6 +113,28 @@ def _linear_response(abc, xi_init, t):
     return xi_init + (b - a * xi_init) * (t / c) * _expm1_ratio(a * t / c)
 
 
+def _response(p: Params, h, xi_init):
+    # regime at the start, the regimes before/after the (single) switch, and its time
+    xi0 = p.F_end / p.k_e
+    xi_b = h - xi0
+    regC, regN = _regimes(p, h)
+    d0 = xi_init - xi_b
+    start_in = jnp.where(d0 == 0, contact_margin(p, h) < 0, d0 < 0)
+
+    def pick(c, x, y):
+        return tuple(jnp.where(c, xa, ya) for xa, ya in zip(x, y))
+
+    r0 = pick(start_in, regC, regN)
+    r1 = pick(start_in, regN, regC)
+    a0, b0, c0 = r0
+    rate0 = b0 - a0 * xi_init
+    safe_rate = jnp.where(rate0 == 0, 1.0, rate0)
+    r = jnp.where(rate0 == 0, -1.0, (xi_b - xi_init) / safe_rate)  # (c0-scaled) distance to the boundary
+    crosses = (r > 0) & (a0 * r < 1)
+    t_sw = jnp.where(crosses, c0 * r * _log1p_ratio(jnp.where(crosses, a0 * r, 0.0)), jnp.inf)
+    return start_in, r0, r1, xi_b, t_sw, crosses
+
+
 def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     r"""Time response of the reduced normal loop, cases 1-3 of section 4.
 
@@ -133,30 +155,14 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     h = p.h if h is None else h
     xi0 = p.F_end / p.k_e
     xi_i = -xi0 if xi_init is None else xi_init
-    xi_b = h - xi0
-    regC, regN = _regimes(p, h)
-    N = contact_margin(p, h)
-    d0 = xi_i - xi_b
-    start_in = jnp.where(d0 == 0, N < 0, d0 < 0)
-
-    def pick(c, x, y):
-        return tuple(jnp.where(c, xa, ya) for xa, ya in zip(x, y))
-
-    r0 = pick(start_in, regC, regN)
-    r1 = pick(start_in, regN, regC)
-    a0, b0, c0 = r0
-    rate0 = b0 - a0 * xi_i
-    safe_rate = jnp.where(rate0 == 0, 1.0, rate0)
-    r = jnp.where(rate0 == 0, -1.0, (xi_b - xi_i) / safe_rate)  # (c0-scaled) distance to the boundary
-    crosses = (r > 0) & (a0 * r < 1)
-    t_sw = jnp.where(crosses, c0 * r * _log1p_ratio(jnp.where(crosses, a0 * r, 0.0)), jnp.inf)
+    start_in, r0, r1, xi_b, t_sw, crosses = _response(p, h, xi_i)
     before = t < t_sw
     xi = jnp.where(
         before,
         _linear_response(r0, xi_i, t),
         _linear_response(r1, xi_b, jnp.where(before, 0.0, t - jnp.where(crosses, t_sw, 0.0))),
     )
-    a, b, c = pick(before, r0, r1)
+    a, b, c = tuple(jnp.where(before, x, y) for x, y in zip(r0, r1))
     xi_dot = (b - a * xi) / c
     F_en = p.k_e * jnp.minimum(xi + xi0 - h, 0.0)
     in_contact = jnp.where(before, start_in, ~start_in)
@@ -164,3 +170,15 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
         t=t + 0.0 * xi, xi=xi, xi_dot=xi_dot, F_en=F_en, F_err=p.F_end - F_en,
         c_n=xi + xi0, in_contact=in_contact, t_switch=t_sw,
     )
+
+
+def peak_rate(p: Params, h=None, xi_init=0.0):
+    """Largest ``|xi'|`` [m/s] of the response to a sharp defect of depth ``h`` met from
+    ``xi(0) = xi_init`` (default 0: the flat steady state). The rate decays within each
+    regime, so the peak is at the start or just after the switch of regime, where it is
+    ``N / c`` of the new regime (eq 55's ``F_end / k_c`` bound for ``h -> -inf``)."""
+    h = p.h if h is None else h
+    start_in, (a0, b0, c0), (_, _, c1), _, _, crosses = _response(p, h, xi_init)
+    rate0 = jnp.abs(b0 - a0 * xi_init) / c0
+    rate_sw = jnp.abs(contact_margin(p, h)) / c1
+    return jnp.maximum(rate0, jnp.where(crosses, rate_sw, 0.0))

@@ -89,3 +89,15 @@ def friction_force(p: Params, F_en, v):
     """Tangential force of the surface on the tool [N]: ``-mu |F_en| sign(v)`` (eq 74,
     sign corrected so that friction opposes the motion)."""
     return -p.mu * jnp.abs(F_en) * friction_sign(p, v)
+
+
+def in_defect(p: Params, x):
+    """Whether path position ``x`` [m] lies in the defect: past ``x_defect`` (``step``,
+    ``ramp``, ``sine``), within ``[x_defect, x_defect + L_defect]`` (``cavity``), or
+    anywhere (``uniform``). Used to window the sweep's metrics."""
+    if p.profile == "uniform":
+        return jnp.ones_like(x, dtype=bool)
+    past = x >= p.x_defect
+    if p.profile == "cavity":
+        return past & (x <= p.x_defect + p.L_defect)
+    return past

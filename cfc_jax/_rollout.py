@@ -67,8 +67,16 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "integrator", "dt", "n_seg", "save_every"))
-def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> Rollout:
+def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int, monitor=None):
+    """The scan shared by ``simulate`` and ``sweep`` (unbatched, not jitted).
+
+    Runs ``n_seg * save_every`` steps and keeps the state every ``save_every`` steps.
+    ``monitor = (init, update)``, if given, folds every step's signals into an
+    accumulator: ``update(p, t, signals, acc) -> acc`` (skipped once diverged), so
+    peaks and integrals are exact at every step without storing every step.
+
+    Returns ``(ts, xs, diverged, t_diverged, acc)``; ``xs`` is NaN from divergence on.
+    """
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     x0 = _closed_loop.initial_state(p, model)
@@ -76,7 +84,7 @@ def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
 
     def one_step(carry, _):
-        x, bad, t_bad, i = carry
+        x, bad, t_bad, i, acc = carry
         t = i.astype(dtype) * dt
         x_new = step(f, t, x, dt)
         newly = ~_healthy(x_new) & ~bad
@@ -85,7 +93,10 @@ def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_
         # A diverged sample restarts from x0 internally (its outputs are masked to NaN),
         # so no inf/NaN arithmetic reaches its neighbours' gradients or its own.
         x_new = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), x0, x_new)
-        return (x_new, bad, t_bad, i + 1), None
+        if monitor is not None:
+            new_acc = monitor[1](p, t + dt, rhs(p, t + dt, x_new)[1], acc)
+            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), acc, new_acc)
+        return (x_new, bad, t_bad, i + 1, acc), None
 
     @jax.checkpoint
     def segment(carry, _):
@@ -94,12 +105,24 @@ def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_
         saved = jax.tree_util.tree_map(lambda v: jnp.where(bad, jnp.nan, v), x)
         return carry, saved
 
-    init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32))
-    (_, bad, t_bad, _), xs = jax.lax.scan(segment, init, None, length=n_seg)
+    acc0 = None if monitor is None else monitor[0](p, rhs(p, jnp.zeros((), dtype), x0)[1])
+    init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32), acc0)
+    (_, bad, t_bad, _, acc), xs = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
-    sig = jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
-    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **sig)
+    return ts, xs, bad, t_bad, acc
+
+
+def signals(p: Params, model: str, ts, xs) -> dict:
+    """The signals of ``Rollout`` at saved times ``ts`` and states ``xs``."""
+    rhs = _closed_loop.MODELS[model]
+    return jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "integrator", "dt", "n_seg", "save_every"))
+def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> Rollout:
+    ts, xs, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every)
+    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs))
 
 
 def _all_concrete_scalars(p: Params) -> bool:

@@ -7,6 +7,7 @@ from ._closed_form import ClosedForm as ClosedForm
 from ._closed_form import SteadyState as SteadyState
 from ._closed_form import closed_form as closed_form
 from ._closed_form import contact_margin as contact_margin
+from ._closed_form import edge_jump as edge_jump
 from ._closed_form import peak_rate as peak_rate
 from ._closed_form import steady_state as steady_state
 from ._closed_loop import FullState as FullState
@@ -25,11 +26,11 @@ from ._params import xi_0 as xi_0
 from ._rollout import Rollout as Rollout
 from ._rollout import simulate as simulate
 from ._stability import max_stable_dt as max_stable_dt
+from ._stability import modes as modes
 from ._sweep import SweepResult as SweepResult
 from ._sweep import rollout_metrics as rollout_metrics
 from ._sweep import sweep as sweep
 from ._sweep import use_host_devices as use_host_devices
-from ._stability import modes as modes
 from ._trajectory import desired_tangential as desired_tangential
 
 try:

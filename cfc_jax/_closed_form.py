@@ -172,12 +172,31 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     )
 
 
-def peak_rate(p: Params, h=None, xi_init=0.0):
-    """Largest ``|xi'|`` [m/s] of the response to a sharp defect of depth ``h`` met from
-    ``xi(0) = xi_init`` (default 0: the flat steady state). The rate decays within each
-    regime, so the peak is at the start or just after the switch of regime, where it is
-    ``N / c`` of the new regime (eq 55's ``F_end / k_c`` bound for ``h -> -inf``)."""
+def edge_jump(p: Params, h=None):
+    r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
+    state (``xi = 0``, pressing).
+
+    In contact, eq (45) solved for ``c_n'`` (``cfc_jax._controller.reduced_normal_rate``)
+    carries the surface rate through with the factor
+    ``alpha = k_FV k_e / (k_FV k_e + k_c)``: the derivative term ``k_FV F_err'`` of eq (27)
+    answers a step of the surface with a step of the tool, ``alpha`` times as large. Eq
+    (61) starts from ``xi(0) = 0`` and so leaves this out. The tool follows until the
+    step ends or the surface leaves it (``xi_0 + (alpha - 1) s = 0``)."""
     h = p.h if h is None else h
+    xi0 = p.F_end / p.k_e
+    alpha = p.k_FV * p.k_e / (p.k_FV * p.k_e + p.k_c)
+    keeps = xi0 + (alpha - 1.0) * h <= 0
+    ds = jnp.where(keeps, h, xi0 / (1.0 - alpha))
+    return alpha * ds
+
+
+def peak_rate(p: Params, h=None, xi_init=None):
+    """Largest ``|xi'|`` [m/s] after a sharp defect edge of depth ``h``, starting from
+    ``xi_init`` (default ``edge_jump(p, h)``). The rate decays within each regime, so the
+    peak is at the start or just after the switch of regime, where it is ``N / c`` of
+    the new regime (eq 55's ``k_FP F_end / k_c`` for a deep cavity)."""
+    h = p.h if h is None else h
+    xi_init = edge_jump(p, h) if xi_init is None else xi_init
     start_in, (a0, b0, c0), (_, _, c1), _, _, crosses = _response(p, h, xi_init)
     rate0 = jnp.abs(b0 - a0 * xi_init) / c0
     rate_sw = jnp.abs(contact_margin(p, h)) / c1

@@ -92,12 +92,14 @@ def friction_force(p: Params, F_en, v):
 
 
 def in_defect(p: Params, x):
-    """Whether path position ``x`` [m] lies in the defect: past ``x_defect`` (``step``,
-    ``ramp``, ``sine``), within ``[x_defect, x_defect + L_defect]`` (``cavity``), or
-    anywhere (``uniform``). Used to window the sweep's metrics."""
+    """Whether path position ``x`` [m] lies in the defect, past its edges: from
+    ``x_defect + 5 w_edge`` on (``step``, ``ramp``, ``sine``; the smooth edge has then
+    risen to 99.995 % and its slope is 4e-4 of its peak), up to ``x_defect + L_defect - 5 w_edge``
+    for ``cavity``, anywhere
+    for ``uniform``. Windows the sweep's metrics."""
     if p.profile == "uniform":
         return jnp.ones_like(x, dtype=bool)
-    past = x >= p.x_defect
+    past = x >= p.x_defect + 5.0 * p.w_edge
     if p.profile == "cavity":
-        return past & (x <= p.x_defect + p.L_defect)
+        return past & (x <= p.x_defect + p.L_defect - 5.0 * p.w_edge)
     return past

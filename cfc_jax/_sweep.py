@@ -53,6 +53,7 @@ CLOSED_FORM_UNITS = {
     "xi_dot_max": "m/s",
 }
 SETTLING_BAND = 0.02
+LANES = 16
 
 
 class _Acc(NamedTuple):
@@ -328,7 +329,10 @@ def sweep(
     chunk = min(total, 8192) if chunk_size is None else int(chunk_size)
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
-    chunk = n_dev * math.ceil(chunk / n_dev)
+    # Every chunk is padded to a multiple of LANES per device: XLA's CPU code then runs
+    # each sample through the same vector instructions whatever the chunk size (a scalar
+    # remainder loop rounds differently), so chunked and unchunked sweeps agree bit for bit.
+    chunk = n_dev * LANES * math.ceil(chunk / (n_dev * LANES))
     n_chunks = math.ceil(total / chunk)
     dtype = str(jnp.result_type(float))
 

@@ -1,0 +1,136 @@
+"""sweep: simulated design surfaces against the closed form, chunking, resuming."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+import cfc_jax
+
+GRID = dict(
+    k_k=np.array([0.0, 1000.0, 5000.0, 24000.0]),
+    k_c=np.array([20.0, 100.0, 500.0]),
+    h=np.array([-0.002, -0.01, -0.05]),
+    k_e=np.array([500.0, 2000.0]),
+)
+
+
+@pytest.fixture(scope="module")
+def small():
+    p = cfc_jax.case_study_params(k_FP=1.5)
+    return p, cfc_jax.sweep(p, GRID, t_final=10.0, dt=1e-3)
+
+
+def test_grid_matches_closed_form(small):
+    p, res = small
+    assert res.shape == (4, 3, 3, 2) and list(res.coords) == ["k_k", "k_c", "h", "k_e"]
+    cf = res.closed_form
+    assert not res.diverged.any()
+    lost = ~cf["in_contact"]
+    assert 0 < lost.sum() < lost.size  # the grid mixes contact kept and lost
+    # steady values to 0.5 % of their scale (the deformation |xi_0| or the demand |F_end|)
+    xi0 = abs(float(p.F_end)) / res.coords["k_e"]
+    np.testing.assert_array_less(np.abs(res.xi_ss - cf["xi_ss"]), 5e-3 * np.maximum(np.abs(cf["xi_ss"]), xi0))
+    np.testing.assert_array_less(np.abs(res.F_en_ss - cf["F_en_ss"]), 5e-3 * abs(float(p.F_end)))
+    np.testing.assert_array_less(np.abs(res.F_err_ss - cf["F_err_ss"]), 5e-3 * abs(float(p.F_end)))
+    # contact is lost during the passage exactly where the closed form says it is lost for good
+    assert ((res.contact_lost > 0.5) == lost).all()
+
+
+def test_peak_rate_matches_closed_form_for_a_sharp_edge():
+    # eq 55's transient speed: the closed form assumes a sharp step (with the jump of
+    # edge_jump); a 2 um edge, crossed in 0.07 ms, is one. The metric's window opens
+    # 5 edge widths past the edge, 0.3 ms later: 0.7 % of the fastest decay here.
+    p = cfc_jax.case_study_params(k_FP=0.8, w_edge=2e-6)
+    grid = dict(k_c=np.array([50.0, 500.0]), h=np.array([-0.004, -0.05]))
+    res = cfc_jax.sweep(p, grid, t_final=4.5, dt=1e-5)
+    np.testing.assert_allclose(res.xi_dot_max, res.closed_form["xi_dot_max"], rtol=0.03)
+
+
+def test_single_run_agrees_with_sweep_entry(small):
+    p, res = small
+    i = (2, 1, 2, 0)
+    q = p.replace(**{k: float(v[j]) for (k, v), j in zip(res.coords.items(), i)})
+    r = cfc_jax.simulate(q, t_final=10.0, dt=1e-3)
+    assert float(r.xi[-1]) == pytest.approx(float(res.xi_ss[i]), rel=1e-12)
+    d = np.asarray(r.c_tau) >= float(q.x_defect + 5 * q.w_edge)
+    assert float(res.xi_max[i]) == pytest.approx(float(np.asarray(r.xi)[d][np.argmax(np.abs(np.asarray(r.xi)[d]))]), rel=1e-12)
+    assert float(res.F_err_rms[i]) == pytest.approx(float(np.sqrt(np.mean(np.asarray(r.F_err)[d][1:] ** 2))), rel=1e-2)
+
+
+def test_chunked_equals_unchunked_bit_for_bit():
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 5000.0, 5), k_e=np.array([500.0, 1000.0, 2000.0, 3000.0]), h=np.array([-0.005, -0.05]))
+    a = cfc_jax.sweep(p, grid, t_final=1.5, dt=1e-3)
+    b = cfc_jax.sweep(p, grid, t_final=1.5, dt=1e-3, chunk_size=16)
+    assert b.info["n_chunks"] == 3 and a.info["n_chunks"] == 1
+    for k in a.metrics:
+        np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
+
+
+def test_store_refuses_a_different_sweep(tmp_path):
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.array([0.0, 500.0]), k_e=np.array([1000.0, 3000.0]))
+    cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
+    again = cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
+    assert again.info["computed"] == 0  # everything came from the store
+    with pytest.raises(ValueError, match=r"differs in grid \(k_k\)"):
+        cfc_jax.sweep(p, dict(grid, k_k=np.array([0.0, 600.0])), t_final=0.5, dt=1e-3, out=str(tmp_path))
+    with pytest.raises(ValueError, match=r"fixed \(k_c\)"):
+        cfc_jax.sweep(p.replace(k_c=60.0), grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
+    loaded = cfc_jax.SweepResult.load(str(tmp_path / "result.npz"))
+    np.testing.assert_array_equal(loaded.xi_ss, again.xi_ss)
+    assert loaded.units["k_k"] == "N/m" and loaded.units["xi_ss"] == "m"
+
+
+def test_bad_grid():
+    p = cfc_jax.case_study_params()
+    with pytest.raises(ValueError, match="'k_k'"):
+        cfc_jax.sweep(p, dict(kk=[1.0]))
+    with pytest.raises(ValueError, match="non-empty"):
+        cfc_jax.sweep(p, dict(k_k=[]))
+    with pytest.raises(ValueError, match="k_c"):
+        cfc_jax.sweep(p, dict(k_c=[10.0, -1.0]))
+
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys, jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np, cfc_jax
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 5000.0, 16), k_e=np.linspace(500.0, 4000.0, 16))
+    cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16, out=sys.argv[1])
+    """
+)
+
+
+def test_killed_sweep_resumes_to_identical_result(tmp_path):
+    import jax
+
+    out = tmp_path / "store"
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(out)])
+    chunks = out / "chunks"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if chunks.exists() and len([f for f in os.listdir(chunks) if f.endswith(".npz")]) >= 2:
+            break
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(f for f in os.listdir(chunks) if f.endswith(".npz"))
+    assert 2 <= len(done) < 16, "the sweep was not interrupted mid-way"
+    assert not (out / "result.npz").exists()
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 5000.0, 16), k_e=np.linspace(500.0, 4000.0, 16))
+    assert jax.config.jax_enable_x64
+    resumed = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16, out=str(out))
+    assert resumed.info["computed"] == 16 * (16 - len(done))
+    fresh = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16)
+    for k in fresh.metrics:
+        np.testing.assert_array_equal(resumed.metrics[k], fresh.metrics[k])

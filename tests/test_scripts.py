@@ -1,0 +1,59 @@
+"""The scripts in sweeps/ run end to end at a tiny size and write their files."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run(script, *args):
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "sweeps", script), *args],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout
+
+
+@pytest.mark.parametrize("script", ["fig5_7_surfaces.py", "fig10_12_case_studies.py", "fig14_full_model.py",
+                                    "stability_map.py", "optimize_gains.py"])
+def test_help(script):
+    if not os.path.exists(os.path.join(ROOT, "sweeps", script)):
+        pytest.skip(f"{script} not written yet")
+    out = _run(script, "--help")
+    assert "--out" in out and "example:" in out
+
+
+def test_fig5_7_tiny(tmp_path):
+    out = _run("fig5_7_surfaces.py", "--out", str(tmp_path), "--n-ke", "3", "--n-kk", "3", "--h", "-0.005",
+               "--k-c", "500", "--quiet")
+    assert "9 combinations" in out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert all(os.path.getsize(f) > 5000 for f in s["figures"]) and len(s["figures"]) == 3
+    assert os.path.exists(tmp_path / "sweep" / "result.npz")
+    assert s["deviation"]["xi_ss"]["contact kept, settled"]["max_abs"] < 1e-5
+
+
+def test_case_studies_tiny(tmp_path):
+    _run("fig10_12_case_studies.py", "--out", str(tmp_path), "--t-final", "5")
+    s = json.loads((tmp_path / "case_studies.json").read_text())
+    assert set(s["figures"]) == {"fig10", "fig11", "fig12"}
+    fig12 = s["figures"]["fig12"]["runs"]
+    assert fig12[0]["contact_lost_fraction_in_defect"] < 0.2 < fig12[1]["contact_lost_fraction_in_defect"]
+
+
+def test_fig14_tiny(tmp_path):
+    _run("fig14_full_model.py", "--out", str(tmp_path), "--t-final", "1", "--dt", "2e-4")
+    s = json.loads((tmp_path / "fig14.json").read_text())
+    assert os.path.getsize(s["png"]) > 10000 and not s["diverged"]
+
+
+def test_stability_map_tiny(tmp_path):
+    _run("stability_map.py", "--out", str(tmp_path), "--n", "2", "--k-FV", "0.01", "--t-final", "0.3",
+         "--kc-range", "1", "1000", "--quiet")
+    s = json.loads((tmp_path / "stability.json").read_text())
+    assert s["n_combinations"] == 4 and os.path.getsize(s["png"]) > 5000
+    row = s["by_k_FV"][0]
+    assert row["diverged"] >= 1 and row["linear_unstable"] >= 1  # k_c = 1 with k_k = 1e6 is unstable

@@ -134,3 +134,31 @@ def test_killed_sweep_resumes_to_identical_result(tmp_path):
     fresh = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16)
     for k in fresh.metrics:
         np.testing.assert_array_equal(resumed.metrics[k], fresh.metrics[k])
+
+
+TWO_DEVICES = textwrap.dedent(
+    """
+    import sys, jax, cfc_jax
+    cfc_jax.use_host_devices(2)
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    assert len(jax.local_devices()) == 2
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 5000.0, 9), k_e=np.array([500.0, 1000.0, 3000.0]), h=np.array([-0.005, -0.05]))
+    res = cfc_jax.sweep(p, grid, t_final=1.0, dt=1e-3, chunk_size=32)
+    assert len(res.info["devices"]) == 2
+    np.savez(sys.argv[1], **res.metrics)
+    """
+)
+
+
+def test_two_host_devices_give_the_same_result(tmp_path):
+    path = tmp_path / "two.npz"
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 5000.0, 9), k_e=np.array([500.0, 1000.0, 3000.0]), h=np.array([-0.005, -0.05]))
+    one = cfc_jax.sweep(p, grid, t_final=1.0, dt=1e-3, chunk_size=32)
+    with np.load(path) as two:
+        for k in one.metrics:
+            np.testing.assert_array_equal(two[k], one.metrics[k])

@@ -16,6 +16,13 @@ from ._closed_loop import initial_state as initial_state
 from ._controller import combined_force_control as combined_force_control
 from ._environment import contact as contact
 from ._environment import surface as surface
+from ._optimize import OptimizeResult as OptimizeResult
+from ._optimize import ParetoFront as ParetoFront
+from ._optimize import adam_optimizer as adam_optimizer
+from ._optimize import default_optimizer as default_optimizer
+from ._optimize import optimize_gains as optimize_gains
+from ._optimize import pareto_front as pareto_front
+from ._optimize import tracking_cost as tracking_cost
 from ._params import FIELDS as FIELDS
 from ._params import PROFILES as PROFILES
 from ._params import UNITS as UNITS

@@ -1,0 +1,96 @@
+"""Gain optimization: known optima, grid search, robust scenarios, divergence."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cfc_jax
+
+
+def _steady_case(k_e, h, k_FP=1.3):
+    # tool on a uniform defect from the start: by t = 1.5 s the reduced loop is steady
+    return cfc_jax.case_study_params(profile="uniform", k_e=k_e, h=h, k_k=1000.0, k_FP=k_FP)
+
+
+@pytest.mark.parametrize("k_e,h,w_F,w_xi", [(500.0, -0.005, 2.0, 8e6), (4000.0, -0.001, 1.0, 2e7)])
+def test_optimize_gains_recovers_closed_form_optimum(k_e, h, w_F, w_xi):
+    # d/dk_k [w_F F_err_ss^2 + w_xi xi_ss^2] = 0  =>  k_k* = (w_xi / w_F) k_FP / k_e
+    p = _steady_case(k_e, h)
+    res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(w_F, w_xi, t_start=1.5), gains=("k_k",),
+                                 t_final=2.5, dt=1e-3, steps=15, progress=False)
+    assert res.gains["k_k"] == pytest.approx(w_xi / w_F * 1.3 / k_e, rel=1e-2)
+    assert res.loss_history[-1] <= res.loss_history[0]
+    assert res.params.k_k == pytest.approx(res.gains["k_k"])
+    assert not res.diverged.any()
+
+
+def test_pareto_front_recovers_closed_form_optima():
+    k_e, h = 1000.0, -0.005
+    ratios = np.array([2e5, 1e6, 5e6])
+    p = _steady_case(k_e, h)
+    front = cfc_jax.pareto_front(p, ratios, gains=("k_k",), t_start=1.5, t_final=2.5, dt=1e-3, steps=15)
+    np.testing.assert_allclose(front.gains["k_k"], ratios * 1.3 / k_e, rtol=1e-2)
+    # the optimized pairs lie on Fig 7's line F_err = k_e (h - xi) (both negative here)
+    np.testing.assert_allclose(front.F_err, k_e * (np.abs(h) - front.xi), rtol=1e-3)
+    assert np.all(np.diff(front.xi) < 0)  # more weight on xi, smaller xi
+
+
+def test_gradient_optimum_agrees_with_grid_search():
+    # full-trajectory cost over the cavity passage, two gains, against a dense vmapped grid;
+    # a user cost: tracking plus a penalty on the transient speed xi' (the paper's velocity
+    # limit), which gives k_c an interior optimum
+    p = cfc_jax.case_study_params(h=-0.01, x_defect=0.235, t_c1=0.0, t_c2=5.0, k_k=600.0, k_c=15.0)
+    base = cfc_jax.tracking_cost(1.0, 3e5, t_start=0.25)
+
+    def cost(r):
+        return base(r) + 1e4 * jnp.mean(jnp.where(r.t >= 0.25, r.xi_dot**2, 0.0))
+
+    kw = dict(t_final=1.0, dt=1e-3, save_every=2)
+    kk = np.geomspace(100.0, 3000.0, 24)
+    kc = np.geomspace(5.0, 400.0, 24)
+    KK, KC = np.meshgrid(kk, kc, indexing="ij")
+    grid_cost = jax.jit(jax.vmap(lambda a, b: cost(cfc_jax.simulate(p.replace(k_k=a, k_c=b), **kw))))
+    J = np.asarray(grid_cost(jnp.asarray(KK.ravel()), jnp.asarray(KC.ravel()))).reshape(KK.shape)
+    i, j = np.unravel_index(np.argmin(J), J.shape)
+    assert 0 < i < len(kk) - 1 and 0 < j < len(kc) - 1, "the grid must bracket the optimum"
+    res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c"), steps=25, progress=False, **kw)
+    # within one grid cell (log spacing) of the grid's best point, and no worse than it
+    assert abs(np.log(res.gains["k_k"] / kk[i])) <= np.log(kk[1] / kk[0])
+    assert abs(np.log(res.gains["k_c"] / kc[j])) <= np.log(kc[1] / kc[0])
+    assert res.loss <= J[i, j] * (1 + 1e-9)
+
+
+def test_robust_scenarios_and_divergence_reported():
+    p = cfc_jax.case_study_params(profile="uniform", k_k=800.0)
+    scenarios = dict(h=np.array([-0.002, -0.005, -0.01, -0.005]), w_f=np.array([2000.0, 2000.0, 2000.0, 2000.0]))
+    cost = cfc_jax.tracking_cost(1.0, 1e6, t_start=1.0)
+    kw = dict(gains=("k_k",), t_final=1.5, dt=1e-3, steps=4, progress=False, optimizer=cfc_jax.adam_optimizer(4, 0.2))
+    mean = cfc_jax.optimize_gains(p, cost, scenarios=scenarios, **kw)
+    worst = cfc_jax.optimize_gains(p, cost, scenarios=scenarios, aggregate="worst", **kw)
+    assert mean.scenario_losses.shape == (4,) and not mean.diverged.any()
+    assert worst.loss == pytest.approx(worst.scenario_losses.max())
+    # worst case weighs the deep cavity, where more k_k pays off (k_k* is h-independent
+    # in the steady state, so they agree here; the test is that both run and agree)
+    assert worst.gains["k_k"] == pytest.approx(mean.gains["k_k"], rel=0.05)
+
+
+def test_diverging_scenario_is_excluded_not_averaged():
+    # the full model at dt = 1e-4 diverges for a force filter at 1e5 rad/s (stability bound 1.4e-5 s)
+    p = cfc_jax.paper_params(profile="uniform", h=-0.003, k_k=3000.0, k_c=300.0, eps_contact=1e-5)
+    scenarios = dict(w_f=np.array([2000.0, 1e5]))
+    res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), gains=("k_k", "k_c"), model="full",
+                                 scenarios=scenarios, t_final=0.05, dt=1e-4, steps=2, progress=False,
+                                 optimizer=cfc_jax.adam_optimizer(2))
+    assert res.diverged.tolist() == [False, True]
+    assert np.isfinite(res.loss) and np.isfinite(res.grad_norm)
+    assert res.loss == pytest.approx(res.scenario_losses[0])
+
+
+def test_forward_mode_gradient_equals_reverse():
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.004, eps_contact=1e-4)
+    cost = cfc_jax.tracking_cost(1.0, 1e6)
+    kw = dict(gains=("k_k", "k_c"), t_final=0.5, dt=1e-3, steps=1, progress=False, optimizer=cfc_jax.adam_optimizer(1))
+    a = cfc_jax.optimize_gains(p, cost, mode="reverse", **kw)
+    b = cfc_jax.optimize_gains(p, cost, mode="forward", **kw)
+    assert a.grad_norm == pytest.approx(b.grad_norm, rel=1e-9)

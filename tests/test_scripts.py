@@ -57,3 +57,12 @@ def test_stability_map_tiny(tmp_path):
     assert s["n_combinations"] == 4 and os.path.getsize(s["png"]) > 5000
     row = s["by_k_FV"][0]
     assert row["diverged"] >= 1 and row["linear_unstable"] >= 1  # k_c = 1 with k_k = 1e6 is unstable
+
+
+def test_optimize_gains_tiny(tmp_path):
+    out = _run("optimize_gains.py", "--out", str(tmp_path), "--steps", "2", "--t-final", "4.5", "--n-pareto", "2",
+               "--quiet")
+    assert "paper case: k_k =" in out
+    s = json.loads((tmp_path / "optimize.json").read_text())
+    assert s["paper_case"]["loss"] < s["paper_case"]["loss_start"]
+    assert all(os.path.getsize(f) > 5000 for f in s["figures"])

@@ -67,7 +67,8 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
-def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int, monitor=None):
+def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int, monitor=None,
+              checkpoint: bool = True):
     """The scan shared by ``simulate`` and ``sweep`` (unbatched, not jitted).
 
     Runs ``n_seg * save_every`` steps and keeps the state every ``save_every`` steps.
@@ -98,13 +99,14 @@ def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, 
             acc = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), acc, new_acc)
         return (x_new, bad, t_bad, i + 1, acc), None
 
-    @jax.checkpoint
     def segment(carry, _):
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every)
         x, bad = carry[0], carry[1]
         saved = jax.tree_util.tree_map(lambda v: jnp.where(bad, jnp.nan, v), x)
         return carry, saved
 
+    if checkpoint:
+        segment = jax.checkpoint(segment)
     acc0 = None if monitor is None else monitor[0](p, rhs(p, jnp.zeros((), dtype), x0)[1])
     init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32), acc0)
     (_, bad, t_bad, _, acc), xs = jax.lax.scan(segment, init, None, length=n_seg)
@@ -119,9 +121,11 @@ def signals(p: Params, model: str, ts, xs) -> dict:
     return jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "integrator", "dt", "n_seg", "save_every"))
-def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> Rollout:
-    ts, xs, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every)
+@functools.partial(jax.jit, static_argnames=("model", "integrator", "dt", "n_seg", "save_every", "checkpoint"))
+def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int,
+         checkpoint: bool = True) -> Rollout:
+    ts, xs, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
+                                      checkpoint=checkpoint)
     return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs))
 
 
@@ -167,6 +171,7 @@ def simulate(
     save_every: int | None = None,
     integrator: str = "rk4",
     check_stability: bool = True,
+    checkpoint: bool = True,
 ) -> Rollout:
     """Simulate the closed loop from the start of section 5 for ``t_final`` seconds.
 
@@ -181,6 +186,9 @@ def simulate(
       integrator: ``"rk4"`` or ``"euler"`` (first order).
       check_stability: with concrete parameters, refuse a ``dt`` beyond the linear
         stability bound (``cfc_jax.max_stable_dt``) with a ``ValueError`` naming it.
+      checkpoint: under reverse-mode differentiation, store one state per saved sample
+        and recompute the steps between (``jax.checkpoint``); memory then grows with the
+        number of saved samples, not of steps. No effect on the forward run.
 
     Returns:
       a ``Rollout`` of ``T = n + 1`` samples at ``t = 0, save_every*dt, ...``.
@@ -200,4 +208,5 @@ def simulate(
     if save_every < 1:
         raise ValueError(f"save_every must be >= 1, got {save_every}.")
     n_seg = max(1, math.ceil(n_steps / save_every))
-    return _run(params, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every)
+    return _run(params, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
+                checkpoint=bool(checkpoint))

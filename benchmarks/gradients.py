@@ -1,0 +1,99 @@
+"""Gradients: reverse mode with and without jax.checkpoint, and forward mode, against one
+forward rollout; time and XLA's temporary memory (from the compiled program's memory
+analysis), for horizons 10^3 ... 10^5; and finite differences with the Numba peer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 epilog="example: python benchmarks/gradients.py --horizons 1000 10000 --batch 64")
+    ap.add_argument("--model", default="full", choices=("reduced", "full"))
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--horizons", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--save-every", type=int, default=100, help="checkpoint interval (steps per saved sample)")
+    ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from _util import append_results, machine, print_table
+
+    import cfc_jax
+
+    p = cfc_jax.paper_params(eps_contact=1e-5, eps_friction=1e-3)
+    dt = 1e-4 if args.model == "full" else 1e-3
+    kk = jnp.linspace(5000.0, 30000.0, args.batch)
+    rows = []
+    for n in args.horizons:
+        se = min(args.save_every, n)
+
+        def make_cost(checkpoint):
+            def rollout_cost(log_kk, k_c):
+                def one(lk):
+                    r = cfc_jax.simulate(p.replace(k_k=jnp.exp(lk), k_c=k_c), args.model, t_final=n * dt, dt=dt,
+                                         save_every=se, check_stability=False, checkpoint=checkpoint)
+                    return jnp.mean(r.F_err**2 + 1e6 * r.xi**2)
+                return jnp.sum(jax.vmap(one)(log_kk))
+            return rollout_cost
+
+        x = jnp.log(kk)
+        fns = {
+            "forward": jax.jit(make_cost(True)),
+            "reverse+checkpoint": jax.jit(jax.grad(make_cost(True), argnums=(0, 1))),
+            "reverse, no checkpoint": jax.jit(jax.grad(make_cost(False), argnums=(0, 1))),
+            "forward-mode (jacfwd, 1 gain: k_c)": jax.jit(jax.jacfwd(make_cost(True), argnums=1)),
+        }
+        lowered = {}
+        t_fwd = None
+        for name, f in fns.items():
+            comp = lowered.get(name) or f.lower(x, 500.0).compile()
+            mem = comp.memory_analysis()
+            temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+            jax.block_until_ready(comp(x, 500.0))
+            t0 = time.perf_counter()
+            jax.block_until_ready(comp(x, 500.0))
+            run = time.perf_counter() - t0
+            t_fwd = t_fwd or run
+            rows.append(dict(mode=name, model=args.model, batch=args.batch, steps=n, save_every=se, run_s=run,
+                             vs_forward=run / t_fwd, temp_MB=None if temp is None else temp / 2**20))
+            print_table(rows[-1:], list(rows[-1]))
+    # finite differences with the fastest peer (Numba): two extra rollouts per gain
+    try:
+        from peers import model as pm
+        from peers import numba_peer
+
+        n = args.horizons[0]
+        x0 = np.array([float(v) for v in cfc_jax.initial_state(cfc_jax.paper_params(), "full")])
+        Pm = np.tile(np.array(pm.pack(cfc_jax.paper_params()), dtype=float), (args.batch, 1))
+        X0 = np.tile(x0, (args.batch, 1))
+        numba_peer.run_full(X0, Pm, dt, 10)
+        t0 = time.perf_counter()
+        for s in (1, -1):
+            Q = Pm.copy()
+            Q[:, pm.NAMES.index("k_k")] *= 1 + s * 1e-6
+            numba_peer.run_full(X0, Q, dt, n)
+        rows.append(dict(mode="finite differences, Numba peer (final state only, 1 gain)", model="full",
+                         batch=args.batch, steps=n, run_s=time.perf_counter() - t0))
+        print_table(rows[-1:], list(rows[-1]))
+    except ImportError:
+        pass
+    append_results(args.results, rows, {"bench": "gradients", **machine()})
+    print()
+    print_table(rows, ["mode", "model", "batch", "steps", "save_every", "run_s", "vs_forward", "temp_MB"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -83,7 +83,7 @@ def full(p: Params, t, x: FullState):
     """
     pos_d, vel_d, acc_d = desired_tangential(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
-    tr = man.trig(x.q1, x.q2)
+    tr = man.trig_isolated(x.q1, x.q2, t)
     c_tau, c_n = man.forward_kinematics(p, tr)
     j11, j12, j21, j22 = man.jacobian(p, tr)
     v_tau = j11 * x.w1 + j12 * x.w2  # eq (3)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +30,17 @@ class Trig(NamedTuple):
 def trig(q1, q2) -> Trig:
     s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
     return Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
+
+
+def trig_isolated(q1, q2, token) -> Trig:
+    """``trig`` evaluated behind a conditional on the unbatched runtime scalar ``token``.
+
+    XLA's CPU fusion recomputes a shared ``sin``/``cos`` inside every fusion that reads it:
+    the full model's RK4 step held 60 sines where 8 suffice (PERF_NOTES). Fusion does not
+    cross a conditional, so the four transcendentals are computed once per evaluation.
+    Under ``vmap`` over ``token`` the conditional becomes a select (correct, no gain).
+    """
+    return jax.lax.cond(jnp.isfinite(token), trig, trig, q1, q2)
 
 
 def forward_kinematics(p: Params, tr: Trig):

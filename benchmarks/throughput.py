@@ -16,6 +16,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 
+def _rel(got, ref):
+    # error per state component relative to that component's scale over the batch
+    # (joint rates pass near zero: a pointwise relative error there means nothing)
+    scale = np.maximum(np.max(np.abs(ref), axis=0), 1e-12)
+    return float(np.max(np.abs(got - ref) / scale))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="example: python benchmarks/throughput.py --batches 1 4096 --peers numpy numba")
@@ -86,7 +93,7 @@ def main(argv=None):
                 for B in args.batches:
                     first, best, out = jax_final(model, integrator, dtype, B)
                     ref = reference(model, integrator, B)
-                    err = float(np.max(np.abs(out - ref) / np.maximum(np.abs(ref), 1e-12)))
+                    err = _rel(out, ref)
                     rows.append(dict(impl="cfc_jax", model=model, integrator=integrator, dtype=dtype, batch=B,
                                      steps=args.steps, compile_s=first - best, run_s=best,
                                      Msps=B * args.steps / best / 1e6, rel_err_vs_f64=err))
@@ -133,7 +140,7 @@ def main(argv=None):
                         else:
                             raise SystemExit(f"unknown peer {peer}")
                         got = peer_states(model, outp)
-                        err = float(np.max(np.abs(got - ref[:Bp]) / np.maximum(np.abs(ref[:Bp]), 1e-12)))
+                        err = _rel(got, ref[:Bp])
                         ok = err < 1e-6 if dtype == "float64" else err < 1e-2
                         rows.append(dict(impl=peer, model=model, integrator="rk4" if peer != "scipy" else "RK45",
                                          dtype=dtype, batch=Bp, steps=args.steps, compile_s=max(first - best, 0.0),
@@ -145,7 +152,7 @@ def main(argv=None):
     print_table(rows, ["impl", "model", "integrator", "dtype", "batch", "steps", "compile_s", "run_s", "Msps",
                        "rel_err_vs_f64"])
     print(f"(Msps: million sample-steps per second; a peer whose state differs from cfc_jax float64 by more "
-          f"than 1e-6 relative (1e-2 in float32) gets no Msps). Machine: {machine()}")
+          f"than 1e-6 relative to each component's scale (1e-2 in float32) gets no Msps). Machine: {machine()}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
-"""Command line: ``cfc-jax simulate`` (also ``python -m cfc_jax``).
+"""The ``cfc-jax`` command line (also ``python -m cfc_jax``).
 
-The default job simulates section 5.2 (the Fig 14 run) with the reduced and the full
-model, prints the steady state in the cavity beside the closed form and the paper's
-numbers, and writes a Fig 14 plot.
+Subcommands: ``simulate``, ``sweep``, ``optimize``, ``reproduce``, ``info``. Scenarios come
+from TOML (``--config``) and ``--set name=value``; every problem with the input is one
+message and exit code 2, before any computation. Every output folder receives the
+resolved ``scenario.toml`` and the package version, so a result can be rerun exactly.
 """
 
 from __future__ import annotations
@@ -10,29 +11,117 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
+
+EXAMPLES = {
+    "simulate": "cfc-jax simulate --out results --set k_k=12000 --set model=full",
+    "sweep": "cfc-jax sweep --grid k_k=0:30000:64 --grid k_e=500,1000,2000 --out results/sweep",
+    "optimize": "cfc-jax optimize --set optimize.w_xi=2.4e7 --set optimize.steps=10 --out results/opt",
+    "reproduce": "cfc-jax reproduce --out paper_figures",
+    "info": "cfc-jax info",
+}
+
+
+class UsageError(Exception):
+    pass
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="cfc-jax",
         description="Combined force control of a manipulator on a flexible surface with defects (JAX).",
-        epilog="example: cfc-jax simulate --out results --t-final 10",
+        epilog="examples:\n  " + "\n  ".join(EXAMPLES.values()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = ap.add_subparsers(dest="command")
-    sim = sub.add_parser(
-        "simulate",
-        help="simulate section 5.2 (reduced and full model), print the steady state, plot Fig 14",
-        epilog="example: cfc-jax simulate --out results --model full --dt 1e-4",
-    )
-    sim.add_argument("--out", default="results", help="output folder (default: results)")
-    sim.add_argument("--model", choices=("both", "reduced", "full"), default="both")
-    sim.add_argument("--t-final", type=float, default=10.0, help="horizon [s] (default 10)")
-    sim.add_argument("--dt", type=float, default=None, help="step [s] (default: per model, within the stability bound)")
-    sim.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    sim.add_argument("--json", action="store_true", help="print the summary as JSON")
+    helps = {
+        "simulate": "simulate a scenario (default: section 5.2 with both models), print the steady state, plot Fig 14",
+        "sweep": "simulate a grid of parameter combinations (resumable), plot the steady error surface",
+        "optimize": "optimize gains by gradient descent through the rollouts (resumable)",
+        "reproduce": "every paper figure into one folder, with an index of what each shows",
+        "info": "versions, devices, dtype",
+    }
+    for name, text in helps.items():
+        s = sub.add_parser(name, help=text, description=text, epilog=f"example: {EXAMPLES[name]}")
+        if name == "info":
+            s.add_argument("--json", action="store_true")
+            continue
+        s.add_argument("--out", default="results" if name != "reproduce" else "paper_figures", help="output folder")
+        s.add_argument("--force", action="store_true", help="overwrite results already in --out")
+        s.add_argument("--quiet", action="store_true", help="no progress display")
+        s.add_argument("--json", action="store_true", help="print the summary as JSON")
+        s.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+        if name == "reproduce":
+            continue
+        s.add_argument("--config", help="scenario file (TOML)")
+        s.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                       help="override a scenario entry: a Params field, dt, t_final, model, base, optimize.KEY")
+        s.add_argument("--print-config", action="store_true", help="print the resolved scenario and exit")
+        if name == "simulate":
+            s.add_argument("--model", choices=("reduced", "full", "both"), default=None,
+                           help="model(s) to run (default: the scenario's, or both when it names none)")
+        if name == "sweep":
+            s.add_argument("--grid", action="append", default=[], metavar="NAME=AXIS",
+                           help="grid axis as start:stop:count or a,b,c (repeatable)")
+            s.add_argument("--chunk-size", type=int, default=None)
     return ap
+
+
+def _scenario(args):
+    from ._scenario import apply_set, load_toml, resolve
+
+    raw = load_toml(args.config) if getattr(args, "config", None) else {}
+    for a in getattr(args, "set", []):
+        apply_set(raw, a)
+    for g in getattr(args, "grid", []):
+        if "=" not in g:
+            raise UsageError(f"--grid {g!r}: expected NAME=AXIS.")
+        k, v = (s.strip() for s in g.split("=", 1))
+        raw.setdefault("grid", {})[k] = v
+    return raw, resolve(raw)
+
+
+def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> None:
+    """Refuse a folder that holds another scenario's results, or (unless resumable) any result."""
+    path = os.path.join(out, "scenario.toml")
+    if os.path.exists(path):
+        with open(path) as f:
+            old = f.read()
+        if old != scenario_toml and not force:
+            raise UsageError(f"{out} holds the results of another scenario (see {path}); use another --out, "
+                             "or --force to replace them.")
+        if old == scenario_toml and not resumable and not force:
+            raise UsageError(f"{out} already holds these results; use --force to compute and overwrite them.")
+    elif os.path.isdir(out) and os.listdir(out) and not force:
+        raise UsageError(f"{out} exists and is not empty (no scenario.toml in it); use another --out or --force.")
+    os.makedirs(out, exist_ok=True)
+    if force and os.path.isdir(os.path.join(out, "sweep")) and os.path.exists(path):
+        with open(path) as f:
+            if f.read() != scenario_toml:
+                import shutil
+
+                shutil.rmtree(os.path.join(out, "sweep"))
+    _atomic_write(path, scenario_toml)
+    from . import __version__
+
+    _atomic_write(os.path.join(out, "VERSION"), f"cfc_jax {__version__}\n")
+
+
+def _atomic_write(path: str, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _x64(args):
+    import jax
+
+    if not getattr(args, "float32", False):
+        jax.config.update("jax_enable_x64", True)
 
 
 def _window_mean(r, t0, t1):
@@ -43,71 +132,292 @@ def _window_mean(r, t0, t1):
     return {k: float(np.mean(np.asarray(getattr(r, k))[m])) for k in ("xi", "F_err", "F_en")}
 
 
-def simulate_cmd(args) -> int:
+def simulate_cmd(args, raw, scn) -> dict:
     import jax
+    import numpy as np
 
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
     import cfc_jax
-    from cfc_jax._plots import fig14
+    from ._plots import fig14
+    from ._scenario import build_params
 
-    p = cfc_jax.paper_params()
-    os.makedirs(args.out, exist_ok=True)
-    models = ("reduced", "full") if args.model == "both" else (args.model,)
-    runs, summary = {}, {"params": "paper_params() (section 5.2)", "dtype": args.dtype, "jax": jax.__version__}
-    t_end = args.t_final
+    p = build_params(scn)
+    if args.model is not None:
+        models = ("reduced", "full") if args.model == "both" else (args.model,)
+    else:
+        models = (scn["model"],) if "model" in raw else ("reduced", "full")
+    runs, summary = {}, {"scenario": scn, "dtype": "float32" if args.float32 else "float64",
+                         "jax": jax.__version__, "version": cfc_jax.__version__}
+    t_end = scn["t_final"]
     for m in models:
         t0 = time.perf_counter()
-        r = cfc_jax.simulate(p, model=m, t_final=args.t_final, dt=args.dt)
+        r = cfc_jax.simulate(p, model=m, t_final=t_end, dt=scn.get("dt"), integrator=scn["integrator"],
+                             save_every=None)
         jax.block_until_ready(r)
-        wall = time.perf_counter() - t0
         runs[m] = r
+        bad_t = float(r.t_diverged)
         summary[m] = {
             "dt": float(r.t[1] - r.t[0]),
-            "wall_s_incl_compile": round(wall, 3),
+            "wall_s_incl_compile": round(time.perf_counter() - t0, 3),
             "diverged": bool(r.diverged),
-            "cavity_steady": _window_mean(r, t_end - 1.0, t_end),
-            "flat_steady": _window_mean(r, 2.5, 3.5),
+            "t_diverged": None if not np.isfinite(bad_t) else bad_t,
+            "end_steady": _window_mean(r, max(0.0, t_end - 0.1 * t_end), t_end),
+            "contact_at_end": bool(r.in_contact[-1]),
         }
+        if t_end > 3.5:
+            summary[m]["flat_steady"] = _window_mean(r, 2.5, 3.5)
+        summary[m]["cavity_steady"] = summary[m]["end_steady"]
     ss = cfc_jax.steady_state(p)
-    summary["closed_form"] = {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en), "tau": float(ss.tau)}
-    summary["paper"] = {"xi": -0.0002, "F_err": -4.8, "F_en": -5.2}
+    summary["closed_form"] = {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en),
+                              "tau": float(ss.tau), "in_contact": bool(ss.in_contact)}
     plot = os.path.join(args.out, "fig14.png")
-    if "full" in runs:
-        fig14(runs["full"], runs.get("reduced"), path=plot)
-    else:
-        fig14(runs["reduced"], None, path=plot)
+    fig14(runs.get("full", runs.get("reduced")), runs.get("reduced") if "full" in runs else None, path=plot)
     summary["plot"] = plot
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    if args.json:
-        print(json.dumps(summary, indent=2))
-        return 0
-    print("cfc_jax: section 5.2, 5 mm cavity from c_tau = 0.28 m (t = 4 s), k_k = 24000, k_c = 500")
-    print(f"steady state in the cavity (mean over t in [{t_end - 1:g}, {t_end:g}] s):")
-    print(f"  {'':14s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}")
-    print(f"  {'paper (5.2)':14s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
-    print(f"  {'closed form':14s}{float(ss.xi):>14.6f}{float(ss.F_err):>12.4f}{float(ss.F_en):>12.4f}")
+    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2))
+    lines = [f"cfc_jax simulate: {', '.join(models)} model(s), t_final = {t_end:g} s, h = {float(p.h):g} m, "
+             f"k_k = {float(p.k_k):g}, k_c = {float(p.k_c):g}, k_e = {float(p.k_e):g}",
+             f"steady state at the end (mean over the last 10 % of the run):",
+             f"  {'':14s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
+    if base_is_paper(raw):
+        lines.append(f"  {'paper (5.2)':14s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
+    lines.append(f"  {'closed form':14s}{float(ss.xi):>14.6f}{float(ss.F_err):>12.4f}{float(ss.F_en):>12.4f}")
     for m in models:
-        s = summary[m]["cavity_steady"]
-        print(f"  {m + ' model':14s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}")
+        s = summary[m]["end_steady"]
+        lines.append(f"  {m + ' model':14s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}")
     for m in models:
         s = summary[m]
-        print(f"{m}: dt = {s['dt']:g} s, {s['wall_s_incl_compile']:.2f} s wall (incl. compile), diverged = {s['diverged']}")
-    print(f"wrote {plot} and {os.path.join(args.out, 'summary.json')}")
-    return 0
+        div = f"DIVERGED at t = {s['t_diverged']:.4g} s" if s["diverged"] else "no divergence"
+        lines.append(f"{m}: dt = {s['dt']:g} s, {s['wall_s_incl_compile']:.2f} s wall (incl. compile), {div}")
+    lines.append(f"wrote {plot}, summary.json and scenario.toml to {args.out}")
+    summary["text"] = lines
+    return summary
+
+
+def base_is_paper(raw) -> bool:
+    return not raw.get("params") and raw.get("base", "paper") == "paper"
+
+
+def sweep_cmd(args, raw, scn) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import cfc_jax
+    from ._scenario import build_params
+
+    if not scn["grid"]:
+        raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
+    p = build_params(scn)
+    grid = {k: np.asarray(v) for k, v in scn["grid"].items()}
+    res = cfc_jax.sweep(p, grid, model=scn["model"], t_final=scn["t_final"], dt=scn.get("dt"),
+                        chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
+                        progress=None if not args.quiet else False, integrator=scn["integrator"])
+    names = list(grid)
+    plot = None
+    if len(names) >= 1:
+        idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
+        sim, cf = res.xi_ss[idx], res.closed_form["xi_ss"][idx]
+        fig, axs = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+        for ax, data, title in ((axs[0], sim, "simulated"), (axs[1], cf, "closed form")):
+            if len(names) == 1:
+                ax.plot(grid[names[0]], data, "o-")
+                ax.set_xlabel(names[0])
+                ax.set_ylabel("xi_ss [m]")
+            else:
+                m = ax.pcolormesh(grid[names[1]], grid[names[0]], data, shading="auto")
+                fig.colorbar(m, ax=ax, label="xi_ss [m]")
+                ax.set_xlabel(names[1])
+                ax.set_ylabel(names[0])
+            ax.set_title(f"steady xi in the defect, {title}")
+        plot = os.path.join(args.out, "xi_ss.png")
+        fig.savefig(plot, dpi=100)
+        plt.close(fig)
+    dev = np.abs(res.xi_ss - res.closed_form["xi_ss"])
+    dev = np.where(np.isfinite(dev), dev, -1)
+    i = np.unravel_index(np.argmax(dev), dev.shape)
+    diverged = np.argwhere(res.diverged)
+    summary = {
+        "scenario": scn, "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
+        "wall_s": res.info["wall_s"], "dt": res.info["dt"], "n_diverged": int(res.diverged.sum()),
+        "diverged": [{k: float(grid[k][j]) for k, j in zip(names, d)} | {"t": float(res.t_diverged[tuple(d)])}
+                     for d in diverged[:20]],
+        "largest_xi_deviation": {"value": float(dev[i]), "at": {k: float(grid[k][j]) for k, j in zip(names, i)}},
+        "result": os.path.join(args.out, "sweep", "result.npz"), "plot": plot,
+    }
+    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2, default=float))
+    at = ", ".join(f"{k}={v:.4g}" for k, v in summary["largest_xi_deviation"]["at"].items())
+    lines = [f"cfc_jax sweep: {summary['n_combinations']} combinations ({' x '.join(str(len(v)) for v in grid.values())}"
+             f" over {', '.join(names)}), {summary['computed']} computed now, {summary['wall_s']:.2f} s, "
+             f"dt = {summary['dt']:g} s",
+             f"  largest |xi_ss - closed form| = {dev[i]:.3g} m at {at}",
+             f"  diverged: {summary['n_diverged']}" + (" (first: " + ", ".join(
+                 f"{k}={v:.4g}" for k, v in summary["diverged"][0].items()) + ")" if summary["diverged"] else ""),
+             f"wrote {summary['result']}" + (f", {plot}" if plot else "") + f" and summary.json to {args.out}"]
+    summary["text"] = lines
+    return summary
+
+
+def optimize_cmd(args, raw, scn) -> dict:
+    import numpy as np
+
+    import cfc_jax
+    from ._scenario import build_params
+
+    o = scn["optimize"]
+    gains = tuple(o.get("gains", ["k_k", "k_c"]))
+    steps = int(o.get("steps", 15))
+    p = build_params(scn)
+    cost = cfc_jax.tracking_cost(o.get("w_F", 1.0), o.get("w_xi", 2.4e7), o.get("w_u", 0.0),
+                                 t_start=o.get("t_start", 3.5 if scn["t_final"] > 4 else 0.0))
+    progress_path = os.path.join(args.out, "optimize_progress.json")
+    done, history = 0, []
+    if os.path.exists(progress_path) and not args.force:
+        with open(progress_path) as f:
+            saved = json.load(f)
+        done, history = saved["step"], saved["history"]
+        p = p.replace(**saved["gains"])  # continue from the last saved gains
+
+    def save(k, loss, g):
+        history.append({"step": done + k + 1, "loss": loss, **g})
+        _atomic_write(progress_path, json.dumps({"step": done + k + 1, "gains": g, "history": history}))
+
+    remaining = max(0, steps - done)
+    scenarios = {k: np.asarray(v) for k, v in o.get("scenarios", {}).items()} or None
+    if remaining:
+        res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=remaining,
+                                     t_final=scn["t_final"], dt=scn.get("dt"), aggregate=o.get("aggregate", "mean"),
+                                     progress=None if not args.quiet else False, callback=save)
+        # the callback saw the gains each step was taken from; record the final ones too
+        _atomic_write(progress_path, json.dumps({"step": steps, "gains": res.gains, "history": history}))
+        gains_final, loss, gnorm, div = res.gains, res.loss, res.grad_norm, res.diverged.tolist()
+    else:
+        with open(progress_path) as f:
+            gains_final = json.load(f)["gains"]
+        loss, gnorm, div = (history[-1]["loss"] if history else None), None, []
+    summary = {"scenario": scn, "gains": gains_final, "loss": loss, "grad_norm": gnorm, "steps": steps,
+               "resumed_from_step": done, "diverged_scenarios": div, "history": history}
+    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2, default=float))
+    gs = ", ".join(f"{k} = {v:.6g}" for k, v in gains_final.items())
+    lines = [f"cfc_jax optimize: {gs}; loss {loss:.6g}" + (f", |grad| {gnorm:.2g}" if gnorm is not None else "")
+             + (f" (resumed at step {done})" if done else ""),
+             f"wrote summary.json and scenario.toml to {args.out}"]
+    summary["text"] = lines
+    return summary
+
+
+FIGURE_SCRIPTS = [
+    ("fig14_full_model.py", "fig14", "Fig 14: full nonlinear model vs reduced model, section 5.2"),
+    ("fig10_12_case_studies.py", "case_studies", "Figs 10-12: case studies of section 5.1 (k_k, k_c, 5 cm cavity)"),
+    ("fig5_7_surfaces.py", "fig5_7", "Figs 5-7: steady position/force error surfaces, simulated vs closed form"),
+    ("stability_map.py", "stability", "Stability map of the full model over (k_k, k_c, k_FV)"),
+    ("optimize_gains.py", "optimize", "Gain optimization: paper case, robust case, Pareto front over Fig 7"),
+]
+
+
+def _scripts_dir() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    for cand in (os.path.join(here, "sweeps"), os.path.join(os.path.dirname(here), "sweeps")):
+        if os.path.isfile(os.path.join(cand, "fig14_full_model.py")):
+            return cand
+    raise UsageError("the figure scripts (sweeps/) are not installed; run from a source checkout "
+                     "(pip install -e .) to use reproduce.")
+
+
+def reproduce_cmd(args) -> dict:
+    scripts = _scripts_dir()
+    scn_text = "# cfc-jax reproduce: every figure with the scripts' defaults\n"
+    if os.path.exists(os.path.join(args.out, "index.md")) and not args.force:
+        raise UsageError(f"{args.out} already holds a reproduction (index.md); use another --out, or --force.")
+    _prepare_out(args.out, scn_text, args.force, resumable=True)
+    rows = []
+    for script, sub, what in FIGURE_SCRIPTS:
+        out = os.path.join(args.out, sub)
+        t0 = time.perf_counter()
+        cmd = [sys.executable, os.path.join(scripts, script), "--out", out]
+        if args.float32:
+            cmd.append("--float32")
+        if script in ("fig5_7_surfaces.py", "stability_map.py", "optimize_gains.py"):
+            cmd.append("--quiet")
+        if not args.quiet:
+            print(f"[reproduce] {what} ...", file=sys.stderr, flush=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{script} failed:\n{proc.stderr[-2000:]}")
+        pngs = sorted(os.path.relpath(os.path.join(d, f), args.out) for d, _, fs in os.walk(out) for f in fs
+                      if f.endswith(".png"))
+        rows.append({"figure": what, "folder": sub, "png": pngs, "wall_s": round(time.perf_counter() - t0, 1),
+                     "key_numbers": [ln.strip() for ln in proc.stdout.strip().splitlines() if ln.strip()][:6]})
+    index = ["# cfc_jax: the paper's figures, reproduced", "",
+             "| figure | files | key numbers | wall [s] |", "|---|---|---|---|"]
+    for r in rows:
+        files = "<br>".join(f"[{p}]({p})" for p in r["png"][:6])
+        nums = "<br>".join(x.replace("|", "/") for x in r["key_numbers"][:4])
+        index.append(f"| {r['figure']} | {files} | {nums} | {r['wall_s']} |")
+    _atomic_write(os.path.join(args.out, "index.md"), "\n".join(index) + "\n")
+    summary = {"figures": rows, "index": os.path.join(args.out, "index.md")}
+    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2))
+    lines = ["cfc_jax reproduce:"] + [f"  {r['figure']}: {len(r['png'])} PNG in {r['folder']}/ ({r['wall_s']} s)"
+                                      for r in rows] + [f"wrote {summary['index']}"]
+    summary["text"] = lines
+    return summary
+
+
+def info_cmd(args) -> dict:
+    import jax
+    import jaxlib
+    import numpy
+
+    import cfc_jax
+
+    d = {"cfc_jax": cfc_jax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+         "numpy": numpy.__version__, "python": sys.version.split()[0], "devices": [str(x) for x in jax.devices()],
+         "default_float": "float64 (the CLI's default; --float32 to change)",
+         "library_dtype": str(jax.numpy.result_type(float))}
+    d["text"] = [f"{k}: {v}" for k, v in d.items()]
+    return d
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = sys.argv[1:] if argv is None else list(argv)
     ap = _parser()
-    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["simulate", *argv]
     args = ap.parse_args(argv)
-    if args.command == "simulate":
-        return simulate_cmd(args)
-    ap.print_help()
-    return 2
+    from ._scenario import ScenarioError, to_toml
+
+    try:
+        if args.command == "info":
+            summary = info_cmd(args)
+        elif args.command == "reproduce":
+            _x64(args)
+            summary = reproduce_cmd(args)
+        else:
+            raw, scn = _scenario(args)
+            text = to_toml(scn)
+            if args.print_config:
+                print(text, end="")
+                return 0
+            _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
+            _x64(args)
+            summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
+                args, raw, scn)
+    except (ScenarioError, UsageError) as e:
+        print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # validation inside the library (e.g. dt beyond the stability bound)
+        print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ncfc-jax {args.command}: interrupted; rerun the same command to continue from what was saved.",
+              file=sys.stderr)
+        return 130
+    text = summary.pop("text", [])
+    if getattr(args, "json", False):
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print("\n".join(text))
+    return 0
 
 
 if __name__ == "__main__":

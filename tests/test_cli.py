@@ -9,7 +9,7 @@ import sys
 def test_main_job_runs_and_writes_outputs(tmp_path):
     out = tmp_path / "res"
     proc = subprocess.run(
-        [sys.executable, "-m", "cfc_jax", "simulate", "--out", str(out), "--t-final", "6", "--json"],
+        [sys.executable, "-m", "cfc_jax", "simulate", "--out", str(out), "--set", "t_final=6", "--json"],
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr

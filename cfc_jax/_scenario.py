@@ -1,0 +1,226 @@
+"""Scenario files (TOML) and command-line overrides, resolved and validated before any work.
+
+A scenario holds everything a run needs::
+
+    model = "reduced"          # or "full"
+    t_final = 10.0             # [s]
+    dt = 0.001                 # [s], optional
+    base = "paper"             # "paper" (section 5.2) or "case_study" (section 5.1)
+
+    [params]                   # any cfc_jax.Params field; see cfc_jax.UNITS
+    k_k = 24000.0
+    profile = "step"
+
+    [grid]                     # sweep axes: a list, or "start:stop:count"
+    k_k = "0:30000:64"
+    k_e = [500.0, 1000.0, 2000.0]
+
+    [optimize]
+    gains = ["k_k", "k_c"]
+    w_F = 1.0
+    w_xi = 2.4e7
+    steps = 15
+
+Every problem is a ``ScenarioError`` with one readable message (the CLI exits 2).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, suggest
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str}
+OPTIMIZE = {"gains": list, "w_F": float, "w_xi": float, "w_u": float, "t_start": float, "steps": int,
+            "aggregate": str, "scenarios": dict}
+SECTIONS = ("params", "grid", "optimize")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run: unknown name, wrong type, bad value, bad file."""
+
+
+def _close(name, choices):
+    return suggest(name, tuple(choices))
+
+
+def load_toml(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ScenarioError(f"config file {path!r} does not exist.") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"config file {path!r} is not valid TOML: {e}.") from None
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML syntax where it parses (numbers, strings, lists), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_axis(name: str, text) -> list:
+    """Grid axis from ``start:stop:count``, ``a,b,c`` or a TOML list."""
+    if isinstance(text, list):
+        vals = text
+    elif isinstance(text, str) and text.count(":") == 2:
+        a, b, n = text.split(":")
+        try:
+            a, b, n = float(a), float(b), int(n)
+        except ValueError:
+            raise ScenarioError(f"grid axis {name}={text!r}: expected start:stop:count with numbers.") from None
+        if n < 1:
+            raise ScenarioError(f"grid axis {name}={text!r} is empty (count must be >= 1).")
+        vals = np.linspace(a, b, n).tolist()
+    elif isinstance(text, str):
+        parts = [s for s in text.split(",") if s.strip()]
+        try:
+            vals = [float(s) for s in parts]
+        except ValueError:
+            raise ScenarioError(f"grid axis {name}={text!r}: expected numbers separated by commas.") from None
+    elif isinstance(text, (int, float)) and not isinstance(text, bool):
+        vals = [text]
+    else:
+        raise ScenarioError(f"grid axis {name}: expected a list or 'start:stop:count', got {text!r}.")
+    if len(vals) == 0:
+        raise ScenarioError(f"grid axis {name} is empty.")
+    for v in vals:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ScenarioError(f"grid axis {name} holds {v!r}: every value must be a finite number.")
+    return [float(v) for v in vals]
+
+
+def apply_set(scn: dict, assignment: str) -> None:
+    """Apply one ``--set name=value`` (top-level keys, ``Params`` fields, ``optimize.key``)."""
+    if "=" not in assignment:
+        raise ScenarioError(f"--set {assignment!r}: expected name=value.")
+    name, text = (s.strip() for s in assignment.split("=", 1))
+    value = parse_value(text)
+    if name in TOP:
+        scn[name] = value
+    elif name.startswith("optimize."):
+        scn.setdefault("optimize", {})[name.split(".", 1)[1]] = value
+    elif name in FIELDS:
+        scn.setdefault("params", {})[name] = value
+    else:
+        raise ScenarioError(f"--set: unknown name {name!r}." + _close(name, (*TOP, *FIELDS)))
+
+
+def resolve(raw: dict) -> dict:
+    """Check every name, type and value; return the scenario with defaults filled in."""
+    for k in raw:
+        if k not in TOP and k not in SECTIONS:
+            raise ScenarioError(f"unknown key {k!r} in the scenario." + _close(k, (*TOP, *SECTIONS)))
+    scn: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4"}
+    for k, typ in TOP.items():
+        if k in raw:
+            v = raw[k]
+            if typ is float:
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ScenarioError(f"{k} must be a number, got {v!r}.")
+                v = float(v)
+                if not math.isfinite(v) or v <= 0:
+                    raise ScenarioError(f"{k} must be a positive finite number of seconds, got {v!r}.")
+            elif not isinstance(v, str):
+                raise ScenarioError(f"{k} must be a string, got {v!r}.")
+            scn[k] = v
+    if scn["model"] not in ("reduced", "full"):
+        raise ScenarioError(f"model must be 'reduced' or 'full', got {scn['model']!r}.")
+    if scn["base"] not in ("paper", "case_study"):
+        raise ScenarioError(f"base must be 'paper' or 'case_study', got {scn['base']!r}.")
+    if scn["integrator"] not in ("rk4", "euler"):
+        raise ScenarioError(f"integrator must be 'rk4' or 'euler', got {scn['integrator']!r}.")
+    params = dict(raw.get("params", {}))
+    for k, v in params.items():
+        if k not in FIELDS:
+            raise ScenarioError(f"unknown parameter {k!r}." + _close(k, FIELDS))
+        if k == "profile":
+            if v not in PROFILES:
+                raise ScenarioError(f"profile must be one of {PROFILES}, got {v!r}." + _close(str(v), PROFILES))
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ScenarioError(f"parameter {k} [{UNITS[k]}] must be a number, got {v!r}.")
+        else:
+            params[k] = float(v)
+    scn["params"] = params
+    params_obj = build_params(scn)  # validates values, naming the field
+    del params_obj
+    grid = {}
+    for k, v in raw.get("grid", {}).items():
+        if k not in ARRAY_FIELDS:
+            raise ScenarioError(f"grid names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
+        grid[k] = parse_axis(k, v)
+        try:
+            build_params(scn).replace(**{k: np.asarray(grid[k])})
+        except ValueError as e:
+            raise ScenarioError(f"grid axis {k}: {e}") from None
+    scn["grid"] = grid
+    opt = dict(raw.get("optimize", {}))
+    for k, v in opt.items():
+        if k not in OPTIMIZE:
+            raise ScenarioError(f"unknown optimize setting {k!r}." + _close(k, OPTIMIZE))
+        typ = OPTIMIZE[k]
+        if typ is float and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+            raise ScenarioError(f"optimize.{k} must be a finite number, got {v!r}.")
+        if typ is int and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ScenarioError(f"optimize.{k} must be a positive integer, got {v!r}.")
+        if typ is list and not (isinstance(v, list) and v and all(isinstance(g, str) for g in v)):
+            raise ScenarioError(f"optimize.{k} must be a non-empty list of names, got {v!r}.")
+    for g in opt.get("gains", []):
+        if g not in ARRAY_FIELDS:
+            raise ScenarioError(f"optimize.gains names an unknown parameter {g!r}." + _close(g, ARRAY_FIELDS))
+    if opt.get("aggregate", "mean") not in ("mean", "worst", "cvar"):
+        raise ScenarioError(f"optimize.aggregate must be 'mean', 'worst' or 'cvar', got {opt['aggregate']!r}.")
+    for k, v in opt.get("scenarios", {}).items():
+        if k not in ARRAY_FIELDS:
+            raise ScenarioError(f"optimize.scenarios names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
+        opt["scenarios"][k] = parse_axis(f"optimize.scenarios.{k}", v)
+    sizes = {len(v) for v in opt.get("scenarios", {}).values()}
+    if len(sizes) > 1:
+        raise ScenarioError(f"optimize.scenarios lists must have one length, got lengths {sorted(sizes)}.")
+    scn["optimize"] = opt
+    return scn
+
+
+def build_params(scn: dict) -> Params:
+    base = paper_params if scn.get("base", "paper") == "paper" else case_study_params
+    try:
+        return base(**scn.get("params", {}))
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+
+
+def to_toml(scn: dict) -> str:
+    """The resolved scenario as TOML (what ``--print-config`` shows and every output folder keeps)."""
+
+    def val(v):
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, float):
+            return repr(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return str(v)
+
+    lines = [f"{k} = {val(scn[k])}" for k in TOP if k in scn]
+    for sec in SECTIONS:
+        body = scn.get(sec) or {}
+        flat = {k: v for k, v in body.items() if not isinstance(v, dict)}
+        if flat:
+            lines += ["", f"[{sec}]"] + [f"{k} = {val(v)}" for k, v in flat.items()]
+        for k, v in body.items():
+            if isinstance(v, dict) and v:
+                lines += ["", f"[{sec}.{k}]"] + [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"

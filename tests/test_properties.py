@@ -1,0 +1,102 @@
+"""Property-based tests over random valid parameter sets and surface profiles (hypothesis)."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import cfc_jax
+
+PROFILES = ["step", "uniform", "cavity", "ramp", "sine"]
+
+params_st = st.fixed_dictionaries(
+    dict(
+        k_k=st.floats(0.0, 5e4),
+        k_c=st.floats(1.0, 2000.0),
+        k_e=st.floats(100.0, 1e4),
+        h=st.floats(-0.05, 0.01),
+        k_FP=st.floats(0.2, 3.0),
+        k_FV=st.floats(0.0, 0.05),
+        x_defect=st.floats(0.221, 0.26),
+        L_defect=st.floats(0.005, 0.05),
+        w_edge=st.floats(1e-4, 5e-3),
+        profile=st.sampled_from(PROFILES),
+    )
+)
+RUN = dict(t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
+
+
+def _params(d):
+    # t_c1 = 0: the tool moves at once and crosses the defect within the run
+    return cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, **d)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(params_st)
+def test_physical_invariants(d):
+    p = _params(d)
+    r = cfc_jax.simulate(p, **RUN)
+    F, c_n, s = np.asarray(r.F_en), np.asarray(r.c_n), np.asarray(r.surface)
+    if bool(r.diverged):
+        # flagged with a time, NaN from then on
+        assert np.isfinite(float(r.t_diverged))
+        assert np.isnan(F[np.asarray(r.t) >= float(r.t_diverged)]).all()
+        ok = np.asarray(r.t) < float(r.t_diverged) - 1e-9
+    else:
+        assert np.isfinite(F).all() and np.isfinite(c_n).all()
+        ok = slice(None)
+    assert (F[ok] <= 0).all()  # eq 57 sign: the surface only pushes
+    contact = np.asarray(r.in_contact)[ok]
+    assert (contact == (c_n[ok] < s[ok])).all()  # in_contact is penetration
+    assert (F[ok][~contact] == 0).all() and (F[ok][contact] < 0).all()
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(params_st)
+def test_deterministic_bit_for_bit(d):
+    p = _params(d)
+    a = cfc_jax.simulate(p, **RUN)
+    b = cfc_jax.simulate(p, **RUN)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(params_st, min_size=3, max_size=3), st.sampled_from(PROFILES))
+def test_vmapped_equals_single_runs(ds, profile):
+    ps = [_params({**d, "profile": profile}) for d in ds]
+    fields = ("k_k", "k_c", "h", "k_e", "k_FP")
+    cols = {f: jnp.stack([getattr(q, f) for q in ps]) for f in fields}
+    base = ps[0]
+    batch = jax.vmap(lambda c: cfc_jax.simulate(base.replace(**c), **RUN))(cols)
+    for i, q in enumerate(ps):
+        single = cfc_jax.simulate(base.replace(**{f: getattr(q, f) for f in fields}), **RUN)
+        np.testing.assert_allclose(batch.xi[i], single.xi, rtol=1e-12, atol=1e-15)
+        assert bool(batch.diverged[i]) == bool(single.diverged)
+
+
+LONG = r"""
+import resource, sys, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, cfc_jax
+n = int(sys.argv[1])
+p = cfc_jax.case_study_params(profile="sine", h=-0.004, x_defect=0.25, L_defect=0.02)
+r = cfc_jax.simulate(p, t_final=n * 1e-3, dt=1e-3, save_every=n // 1000)
+assert r.xi.shape == (1001,), r.xi.shape
+assert np.isfinite(np.asarray(r.xi)).all() and not bool(r.diverged)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def test_long_run_is_finite_with_flat_memory():
+    # 10^6 steps of the reduced model against 10^4: same saved size, same peak memory
+    rss = []
+    for n in (10_000, 1_000_000):
+        proc = subprocess.run([sys.executable, "-c", LONG, str(n)], capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        rss.append(int(proc.stdout.strip().splitlines()[-1]))
+    assert rss[1] < rss[0] + 50 * 1024  # kB: less than 50 MB more for 100x the steps

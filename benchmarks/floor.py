@@ -40,9 +40,9 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", args.dtype == "float64")
     import jax.numpy as jnp
+    from _util import append_results, machine, print_table
 
     import cfc_jax
-    from _util import append_results, machine, print_table
 
     p = cfc_jax.paper_params()
     B, n = args.batch, args.steps

@@ -117,6 +117,26 @@ def _atomic_write(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _precheck(args, raw, scn) -> None:
+    """Everything that can be refused, refused before the output folder is touched."""
+    from ._rollout import resolve_dt
+    from ._scenario import build_params
+
+    p = build_params(scn)
+    if args.command == "sweep" and not scn["grid"]:
+        raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
+    if args.command == "simulate":
+        if args.model is not None:
+            models = ("reduced", "full") if args.model == "both" else (args.model,)
+        else:
+            models = (scn["model"],) if "model" in raw else ("reduced", "full")
+    else:
+        models = (scn["model"],)
+    if args.command in ("simulate", "optimize"):  # a sweep flags unstable combinations instead
+        for m in models:  # raises ValueError naming the stability bound
+            resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt"), True)
+
+
 def _x64(args):
     import jax
 
@@ -137,6 +157,7 @@ def simulate_cmd(args, raw, scn) -> dict:
     import numpy as np
 
     import cfc_jax
+
     from ._plots import fig14
     from ._scenario import build_params
 
@@ -175,7 +196,7 @@ def simulate_cmd(args, raw, scn) -> dict:
     _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2))
     lines = [f"cfc_jax simulate: {', '.join(models)} model(s), t_final = {t_end:g} s, h = {float(p.h):g} m, "
              f"k_k = {float(p.k_k):g}, k_c = {float(p.k_c):g}, k_e = {float(p.k_e):g}",
-             f"steady state at the end (mean over the last 10 % of the run):",
+             "steady state at the end (mean over the last 10 % of the run):",
              f"  {'':14s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
     if base_is_paper(raw):
         lines.append(f"  {'paper (5.2)':14s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
@@ -204,6 +225,7 @@ def sweep_cmd(args, raw, scn) -> dict:
     import numpy as np
 
     import cfc_jax
+
     from ._scenario import build_params
 
     if not scn["grid"]:
@@ -262,6 +284,7 @@ def optimize_cmd(args, raw, scn) -> dict:
     import numpy as np
 
     import cfc_jax
+
     from ._scenario import build_params
 
     o = scn["optimize"]
@@ -398,8 +421,9 @@ def main(argv=None) -> int:
             if args.print_config:
                 print(text, end="")
                 return 0
-            _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
             _x64(args)
+            _precheck(args, raw, scn)
+            _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
             summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
                 args, raw, scn)
     except (ScenarioError, UsageError) as e:

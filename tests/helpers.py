@@ -13,3 +13,24 @@ def fit_time_constant(t, y, y_inf, lo=1e-5, hi=0.3):
 
 def rel(a, b):
     return abs(float(a) - float(b)) / abs(float(b))
+
+
+def kill_after_chunks(cmd, chunks, n=2, timeout=180):
+    """Start ``cmd``, SIGKILL it once ``chunks`` (a folder) holds ``n`` finished chunk
+    files, and return how many it holds then."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd)
+    deadline = time.time() + timeout
+
+    def count():
+        return len([f for f in os.listdir(chunks) if f.endswith(".npz")]) if os.path.isdir(chunks) else 0
+
+    while time.time() < deadline and count() < n and proc.poll() is None:
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return count()

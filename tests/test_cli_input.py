@@ -1,12 +1,12 @@
 """Bad input through the real command line: exit code 2, one readable message, no traceback."""
 
-import os
 import signal
 import subprocess
 import sys
 import time
 
 import pytest
+from helpers import kill_after_chunks
 
 
 def cli(*args, cwd=None, timeout=300):
@@ -97,16 +97,7 @@ def test_sweep_killed_and_rerun_equals_uninterrupted(tmp_path):
     import numpy as np
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "cfc_jax", *SWEEP, "--out", str(out)])
-    chunks = out / "sweep" / "chunks"
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        if chunks.exists() and len([f for f in os.listdir(chunks) if f.endswith(".npz")]) >= 2:
-            break
-        time.sleep(0.002)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    n_done = len([f for f in os.listdir(chunks) if f.endswith(".npz")])
+    n_done = kill_after_chunks([sys.executable, "-m", "cfc_jax", *SWEEP, "--out", str(out)], out / "sweep" / "chunks")
     assert 2 <= n_done < 16
     rerun = cli(*SWEEP, "--out", str(out), "--json")
     assert rerun.returncode == 0, rerun.stderr

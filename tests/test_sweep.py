@@ -1,14 +1,12 @@
 """sweep: simulated design surfaces against the closed form, chunking, resuming."""
 
-import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 import pytest
+from helpers import kill_after_chunks
 
 import cfc_jax
 
@@ -114,23 +112,14 @@ def test_killed_sweep_resumes_to_identical_result(tmp_path):
     import jax
 
     out = tmp_path / "store"
-    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(out)])
-    chunks = out / "chunks"
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        if chunks.exists() and len([f for f in os.listdir(chunks) if f.endswith(".npz")]) >= 2:
-            break
-        time.sleep(0.002)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = sorted(f for f in os.listdir(chunks) if f.endswith(".npz"))
-    assert 2 <= len(done) < 16, "the sweep was not interrupted mid-way"
+    n_done = kill_after_chunks([sys.executable, "-c", SCRIPT, str(out)], out / "chunks")
+    assert 2 <= n_done < 16, "the sweep was not interrupted mid-way"
     assert not (out / "result.npz").exists()
     p = cfc_jax.case_study_params()
     grid = dict(k_k=np.linspace(0.0, 5000.0, 16), k_e=np.linspace(500.0, 4000.0, 16))
     assert jax.config.jax_enable_x64
     resumed = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16, out=str(out))
-    assert resumed.info["computed"] == 16 * (16 - len(done))
+    assert resumed.info["computed"] == 16 * (16 - n_done)
     fresh = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16)
     for k in fresh.metrics:
         np.testing.assert_array_equal(resumed.metrics[k], fresh.metrics[k])

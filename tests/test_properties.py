@@ -100,3 +100,30 @@ def test_long_run_is_finite_with_flat_memory():
         assert proc.returncode == 0, proc.stderr
         rss.append(int(proc.stdout.strip().splitlines()[-1]))
     assert rss[1] < rss[0] + 50 * 1024  # kB: less than 50 MB more for 100x the steps
+
+
+F32 = r"""
+import json, jax, cfc_jax
+p = cfc_jax.paper_params()
+out = {}
+for m in ("reduced", "full"):
+    r = cfc_jax.simulate(p, m, save_every=100)
+    assert r.xi.dtype == jax.numpy.float32
+    out[m] = [float(r.xi[-1]), float(r.F_err[-1]), bool(r.diverged)]
+print(json.dumps(out))
+"""
+
+
+def test_float32_agrees_with_float64():
+    # the README's claim: float32 holds the steady forces to ~1e-4 and xi to ~0.3 % (full model)
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", F32], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    f32 = json.loads(proc.stdout.strip().splitlines()[-1])
+    for m in ("reduced", "full"):
+        r = cfc_jax.simulate(cfc_jax.paper_params(), m, save_every=100)
+        xi, F_err = float(r.xi[-1]), float(r.F_err[-1])
+        assert not f32[m][2]
+        assert abs(f32[m][0] - xi) < 5e-3 * abs(xi)
+        assert abs(f32[m][1] - F_err) < 5e-4 * abs(F_err)

@@ -21,6 +21,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--horizons", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--save-every", type=int, default=100, help="checkpoint interval (steps per saved sample)")
+    ap.add_argument("--no-checkpoint-max", type=int, default=20000,
+                    help="longest horizon also run without checkpointing (memory grows with the steps)")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
 
@@ -53,9 +55,10 @@ def main(argv=None):
         fns = {
             "forward": jax.jit(make_cost(True)),
             "reverse+checkpoint": jax.jit(jax.grad(make_cost(True), argnums=(0, 1))),
-            "reverse, no checkpoint": jax.jit(jax.grad(make_cost(False), argnums=(0, 1))),
             "forward-mode (jacfwd, 1 gain: k_c)": jax.jit(jax.jacfwd(make_cost(True), argnums=1)),
         }
+        if n <= args.no_checkpoint_max:  # without checkpointing XLA keeps ~145 kB per step at batch 64
+            fns["reverse, no checkpoint"] = jax.jit(jax.grad(make_cost(False), argnums=(0, 1)))
         lowered = {}
         t_fwd = None
         for name, f in fns.items():

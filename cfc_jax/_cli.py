@@ -13,8 +13,9 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
+
+from ._sweep import _atomic_write_text as _atomic_write
 
 EXAMPLES = {
     "simulate": "cfc-jax simulate --out results --set k_k=12000 --set model=full",
@@ -108,13 +109,6 @@ def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> 
     from . import __version__
 
     _atomic_write(os.path.join(out, "VERSION"), f"cfc_jax {__version__}\n")
-
-
-def _atomic_write(path: str, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def _precheck(args, raw, scn) -> None:

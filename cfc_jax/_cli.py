@@ -111,6 +111,13 @@ def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> 
     _atomic_write(os.path.join(out, "VERSION"), f"cfc_jax {__version__}\n")
 
 
+def _simulate_models(args, raw, scn) -> tuple:
+    """``--model``, else the scenario's model if it names one, else both (section 5.2's comparison)."""
+    if args.model is not None:
+        return ("reduced", "full") if args.model == "both" else (args.model,)
+    return (scn["model"],) if "model" in raw else ("reduced", "full")
+
+
 def _precheck(args, raw, scn) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
     from ._rollout import resolve_dt
@@ -119,13 +126,7 @@ def _precheck(args, raw, scn) -> None:
     p = build_params(scn)
     if args.command == "sweep" and not scn["grid"]:
         raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
-    if args.command == "simulate":
-        if args.model is not None:
-            models = ("reduced", "full") if args.model == "both" else (args.model,)
-        else:
-            models = (scn["model"],) if "model" in raw else ("reduced", "full")
-    else:
-        models = (scn["model"],)
+    models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
     if args.command in ("simulate", "optimize"):  # a sweep flags unstable combinations instead
         for m in models:  # raises ValueError naming the stability bound
             resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt"), True)
@@ -156,10 +157,7 @@ def simulate_cmd(args, raw, scn) -> dict:
     from ._scenario import build_params
 
     p = build_params(scn)
-    if args.model is not None:
-        models = ("reduced", "full") if args.model == "both" else (args.model,)
-    else:
-        models = (scn["model"],) if "model" in raw else ("reduced", "full")
+    models = _simulate_models(args, raw, scn)
     runs, summary = {}, {"scenario": scn, "dtype": "float32" if args.float32 else "float64",
                          "jax": jax.__version__, "version": cfc_jax.__version__}
     t_end = scn["t_final"]

@@ -16,14 +16,20 @@ for _name in ("_softplus", "_sigmoid", "desired", "full_rhs", "reduced_rhs"):
 _full, _red = _ns["full_rhs"], _ns["reduced_rhs"]
 
 
+@numba.njit
+def _row(Pm, b):
+    # the 26 parameters of sample b as a tuple (numba needs a fixed-length tuple to unpack)
+    return (Pm[b, 0], Pm[b, 1], Pm[b, 2], Pm[b, 3], Pm[b, 4], Pm[b, 5], Pm[b, 6], Pm[b, 7], Pm[b, 8], Pm[b, 9],
+            Pm[b, 10], Pm[b, 11], Pm[b, 12], Pm[b, 13], Pm[b, 14], Pm[b, 15], Pm[b, 16], Pm[b, 17], Pm[b, 18],
+            Pm[b, 19], Pm[b, 20], Pm[b, 21], Pm[b, 22], Pm[b, 23], Pm[b, 24], Pm[b, 25])
+
+
 @numba.njit(parallel=True)
 def run_full(X, Pm, dt, n_steps):
     """``X``: ``(B, 6)`` states; ``Pm``: ``(B, 26)`` parameters (``model.NAMES``)."""
     out = np.empty_like(X)
     for b in numba.prange(X.shape[0]):
-        P = (Pm[b, 0], Pm[b, 1], Pm[b, 2], Pm[b, 3], Pm[b, 4], Pm[b, 5], Pm[b, 6], Pm[b, 7], Pm[b, 8], Pm[b, 9],
-             Pm[b, 10], Pm[b, 11], Pm[b, 12], Pm[b, 13], Pm[b, 14], Pm[b, 15], Pm[b, 16], Pm[b, 17], Pm[b, 18],
-             Pm[b, 19], Pm[b, 20], Pm[b, 21], Pm[b, 22], Pm[b, 23], Pm[b, 24], Pm[b, 25])
+        P = _row(Pm, b)
         x0, x1, x2, x3, x4, x5 = X[b, 0], X[b, 1], X[b, 2], X[b, 3], X[b, 4], X[b, 5]
         t = 0.0
         h2 = 0.5 * dt
@@ -52,9 +58,7 @@ def run_reduced(X, Pm, dt, n_steps):
     """``X``: ``(B, 3)`` states ``(c_tau, c_tau', c_n)``; ``Pm``: ``(B, 26)``."""
     out = np.empty_like(X)
     for b in numba.prange(X.shape[0]):
-        P = (Pm[b, 0], Pm[b, 1], Pm[b, 2], Pm[b, 3], Pm[b, 4], Pm[b, 5], Pm[b, 6], Pm[b, 7], Pm[b, 8], Pm[b, 9],
-             Pm[b, 10], Pm[b, 11], Pm[b, 12], Pm[b, 13], Pm[b, 14], Pm[b, 15], Pm[b, 16], Pm[b, 17], Pm[b, 18],
-             Pm[b, 19], Pm[b, 20], Pm[b, 21], Pm[b, 22], Pm[b, 23], Pm[b, 24], Pm[b, 25])
+        P = _row(Pm, b)
         x0, x1, x2 = X[b, 0], X[b, 1], X[b, 2]
         t = 0.0
         h2 = 0.5 * dt

@@ -1,46 +1,84 @@
 """cfc_jax: a differentiable, batched JAX simulator of the combined force-control
-strategy for robotized machining of flexible surfaces with defects."""
+strategy for robotized machining of flexible surfaces with defects.
 
-import importlib.metadata
+After P. Gierlak, "Combined strategy for control of interaction force between
+manipulator and flexible environment", Acta Mechanica et Automatica (2017); equation
+numbers in the docstrings are the article's. What the code relies on beyond the
+article is in ``docs/model_notes.md`` and ``docs/perf_notes.md``.
+"""
 
-from ._closed_form import ClosedForm as ClosedForm
-from ._closed_form import SteadyState as SteadyState
-from ._closed_form import closed_form as closed_form
-from ._closed_form import contact_margin as contact_margin
-from ._closed_form import edge_jump as edge_jump
-from ._closed_form import peak_rate as peak_rate
-from ._closed_form import steady_state as steady_state
-from ._closed_loop import FullState as FullState
-from ._closed_loop import ReducedState as ReducedState
-from ._closed_loop import initial_state as initial_state
-from ._controller import combined_force_control as combined_force_control
-from ._environment import contact as contact
-from ._environment import surface as surface
-from ._optimize import OptimizeResult as OptimizeResult
-from ._optimize import ParetoFront as ParetoFront
-from ._optimize import adam_optimizer as adam_optimizer
-from ._optimize import default_optimizer as default_optimizer
-from ._optimize import optimize_gains as optimize_gains
-from ._optimize import pareto_front as pareto_front
-from ._optimize import tracking_cost as tracking_cost
-from ._params import FIELDS as FIELDS
-from ._params import PROFILES as PROFILES
-from ._params import UNITS as UNITS
-from ._params import Params as Params
-from ._params import case_study_params as case_study_params
-from ._params import paper_params as paper_params
-from ._params import xi_0 as xi_0
-from ._rollout import Rollout as Rollout
-from ._rollout import simulate as simulate
-from ._stability import max_stable_dt as max_stable_dt
-from ._stability import modes as modes
-from ._sweep import SweepResult as SweepResult
-from ._sweep import rollout_metrics as rollout_metrics
-from ._sweep import sweep as sweep
-from ._sweep import use_host_devices as use_host_devices
-from ._trajectory import desired_tangential as desired_tangential
+import importlib.metadata as _metadata
+
+from ._closed_form import ClosedForm, SteadyState, closed_form, contact_margin, edge_jump, peak_rate, steady_state
+from ._closed_loop import MODELS, FullState, ReducedState, initial_state, reduced_normal_rate
+from ._controller import combined_force_control
+from ._environment import contact, surface
+from ._integrators import INTEGRATORS
+from ._io import code_version
+from ._optimize import (
+    OptimizeResult,
+    ParetoFront,
+    TrackingCost,
+    adam_optimizer,
+    default_optimizer,
+    optimize_gains,
+    pareto_front,
+    tracking_cost,
+)
+from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, xi_0
+from ._rollout import DEFAULT_DT, Rollout, check_workspace, settled, simulate
+from ._stability import max_stable_dt, modes
+from ._sweep import SweepResult, rollout_metrics, sweep, use_host_devices
+from ._trajectory import desired_tangential
 
 try:
-    __version__ = importlib.metadata.version("cfc_jax")
-except importlib.metadata.PackageNotFoundError:  # running from a source tree
+    __version__ = _metadata.version("cfc_jax")
+except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "DEFAULT_DT",
+    "FIELDS",
+    "INTEGRATORS",
+    "MODELS",
+    "PROFILES",
+    "UNITS",
+    "ClosedForm",
+    "FullState",
+    "OptimizeResult",
+    "Params",
+    "ParetoFront",
+    "ReducedState",
+    "Rollout",
+    "SteadyState",
+    "SweepResult",
+    "TrackingCost",
+    "adam_optimizer",
+    "case_study_params",
+    "check_workspace",
+    "closed_form",
+    "code_version",
+    "combined_force_control",
+    "contact",
+    "contact_margin",
+    "default_optimizer",
+    "desired_tangential",
+    "edge_jump",
+    "initial_state",
+    "max_stable_dt",
+    "modes",
+    "optimize_gains",
+    "paper_params",
+    "pareto_front",
+    "peak_rate",
+    "reduced_normal_rate",
+    "rollout_metrics",
+    "settled",
+    "simulate",
+    "steady_state",
+    "surface",
+    "sweep",
+    "tracking_cost",
+    "use_host_devices",
+    "xi_0",
+]

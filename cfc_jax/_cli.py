@@ -9,13 +9,13 @@ resolved ``scenario.toml`` and the package version, so a result can be rerun exa
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
 
-from ._sweep import _atomic_write_text as _atomic_write
+from ._io import atomic_write as _atomic_write
+from ._io import dumps, version_text
 
 EXAMPLES = {
     "simulate": "cfc-jax simulate --out results --set k_k=12000 --set model=full",
@@ -27,6 +27,10 @@ EXAMPLES = {
 
 
 class UsageError(Exception):
+    pass
+
+
+class ScriptFailed(Exception):
     pass
 
 
@@ -62,7 +66,9 @@ def _parser() -> argparse.ArgumentParser:
                        help="override a scenario entry: a Params field, dt, t_final, model, base, optimize.KEY")
         s.add_argument("--print-config", action="store_true", help="print the resolved scenario and exit")
         if name == "simulate":
-            s.add_argument("--model", choices=("reduced", "full", "both"), default=None,
+            from ._scenario import MODEL_CHOICES
+
+            s.add_argument("--model", choices=MODEL_CHOICES, default=None,
                            help="model(s) to run (default: the scenario's, or both when it names none)")
         if name == "sweep":
             s.add_argument("--grid", action="append", default=[], metavar="NAME=AXIS",
@@ -85,51 +91,81 @@ def _scenario(args):
     return raw, resolve(raw)
 
 
+def _check_out(out: str) -> None:
+    """An output folder that can be written: not empty, not a file, not under a file, writable."""
+    if not out or not out.strip():
+        raise UsageError("--out is empty; give a folder name.")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out {out} is a file, not a folder.")
+    parent = os.path.abspath(out)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise UsageError(f"--out {out}: {parent} is a file, so no folder can be made under it.")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {out}: {parent} is not writable.")
+
+
 def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> None:
-    """Refuse a folder that holds another scenario's results, or (unless resumable) any result."""
+    """Refuse a folder that holds another scenario's results or (without ``--force``) finished
+    results of this one; an interrupted run's folder (no ``summary.json`` yet) is taken up again."""
+    _check_out(out)
     path = os.path.join(out, "scenario.toml")
+    finished = os.path.exists(os.path.join(out, "summary.json"))
     if os.path.exists(path):
-        with open(path) as f:
-            old = f.read()
+        try:
+            with open(path, encoding="utf-8") as f:
+                old = f.read()
+        except (OSError, UnicodeDecodeError) as e:
+            raise UsageError(f"{path} cannot be read ({e}); use another --out, or --force.") from None
         if old != scenario_toml and not force:
             raise UsageError(f"{out} holds the results of another scenario (see {path}); use another --out, "
                              "or --force to replace them.")
-        if old == scenario_toml and not resumable and not force:
-            raise UsageError(f"{out} already holds these results; use --force to compute and overwrite them.")
+        if old == scenario_toml and finished and not force:
+            raise UsageError(f"{out} already holds these results (summary.json); use --force to compute and "
+                             "overwrite them.")
     elif os.path.isdir(out) and os.listdir(out) and not force:
         raise UsageError(f"{out} exists and is not empty (no scenario.toml in it); use another --out or --force.")
     os.makedirs(out, exist_ok=True)
-    if force and os.path.isdir(os.path.join(out, "sweep")) and os.path.exists(path):
-        with open(path) as f:
-            if f.read() != scenario_toml:
-                import shutil
+    if force:
+        import shutil
 
-                shutil.rmtree(os.path.join(out, "sweep"))
+        for name in ("sweep", "summary.json", "optimize_checkpoint.npz", "optimize_progress.json"):
+            target = os.path.join(out, name)
+            if os.path.isdir(target):
+                shutil.rmtree(target)
+            elif os.path.exists(target):
+                os.unlink(target)
+    del resumable  # every command resumes what it saved; see each command
     _atomic_write(path, scenario_toml)
-    from . import __version__
-
-    _atomic_write(os.path.join(out, "VERSION"), f"cfc_jax {__version__}\n")
+    _atomic_write(os.path.join(out, "VERSION"), version_text())
 
 
 def _simulate_models(args, raw, scn) -> tuple:
     """``--model``, else the scenario's model if it names one, else both (section 5.2's comparison)."""
-    if args.model is not None:
-        return ("reduced", "full") if args.model == "both" else (args.model,)
-    return (scn["model"],) if "model" in raw else ("reduced", "full")
+    from ._closed_loop import MODELS
+
+    name = args.model if args.model is not None else (scn["model"] if "model" in raw else "both")
+    return tuple(MODELS) if name == "both" else (name,)
 
 
 def _precheck(args, raw, scn) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
-    from ._rollout import resolve_dt
+    from ._rollout import check_workspace, plan_steps, resolve_dt
     from ._scenario import build_params
 
     p = build_params(scn)
     if args.command == "sweep" and not scn["grid"]:
         raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
+    if args.command != "simulate" and scn["model"] == "both":
+        raise UsageError(f"model = 'both' is for simulate; {args.command} runs one model ('reduced' or 'full').")
     models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
-    if args.command in ("simulate", "optimize"):  # a sweep flags unstable combinations instead
+    if args.command in ("simulate", "optimize"):  # sweep checks its grid itself, before any work
         for m in models:  # raises ValueError naming the stability bound
-            resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt"), True)
+            dt = resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True)
+            plan_steps(scn["t_final"], dt, 1 if args.command == "simulate" else 10)
+            if m == "full":
+                check_workspace(p, scn["t_final"])
 
 
 def _x64(args):
@@ -149,7 +185,6 @@ def _window_mean(r, t0, t1):
 
 def simulate_cmd(args, raw, scn) -> dict:
     import jax
-    import numpy as np
 
     import cfc_jax
 
@@ -159,20 +194,23 @@ def simulate_cmd(args, raw, scn) -> dict:
     p = build_params(scn)
     models = _simulate_models(args, raw, scn)
     runs, summary = {}, {"scenario": scn, "dtype": "float32" if args.float32 else "float64",
-                         "jax": jax.__version__, "version": cfc_jax.__version__}
+                         "jax": jax.__version__, "version": cfc_jax.__version__, "code": cfc_jax.code_version()}
     t_end = scn["t_final"]
     for m in models:
         t0 = time.perf_counter()
-        r = cfc_jax.simulate(p, model=m, t_final=t_end, dt=scn.get("dt"), integrator=scn["integrator"],
+        r = cfc_jax.simulate(p, model=m, t_final=t_end, dt=scn.get("dt", "auto"), integrator=scn["integrator"],
                              save_every=None)
         jax.block_until_ready(r)
         runs[m] = r
         bad_t = float(r.t_diverged)
+        st = cfc_jax.settled(r, p)
         summary[m] = {
             "dt": float(r.t[1] - r.t[0]),
             "wall_s_incl_compile": round(time.perf_counter() - t0, 3),
             "diverged": bool(r.diverged),
-            "t_diverged": None if not np.isfinite(bad_t) else bad_t,
+            "t_diverged": bad_t,
+            "settled": st["settled"],
+            "not_settled_because": st["reason"],
             "end_steady": _window_mean(r, max(0.0, t_end - 0.1 * t_end), t_end),
             "contact_at_end": bool(r.in_contact[-1]),
         }
@@ -185,21 +223,28 @@ def simulate_cmd(args, raw, scn) -> dict:
     plot = os.path.join(args.out, "fig14.png")
     fig14(runs.get("full", runs.get("reduced")), runs.get("reduced") if "full" in runs else None, path=plot)
     summary["plot"] = plot
-    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2))
+    any_unsettled = not all(summary[m]["settled"] for m in models)
     lines = [f"cfc_jax simulate: {', '.join(models)} model(s), t_final = {t_end:g} s, h = {float(p.h):g} m, "
              f"k_k = {float(p.k_k):g}, k_c = {float(p.k_c):g}, k_e = {float(p.k_e):g}",
-             "steady state at the end (mean over the last 10 % of the run):",
+             ("values at the end (mean over the last 10 % of the run; NOT a steady state where marked):"
+              if any_unsettled else "steady state at the end (mean over the last 10 % of the run):"),
              f"  {'':14s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
     if base_is_paper(raw):
         lines.append(f"  {'paper (5.2)':14s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
     lines.append(f"  {'closed form':14s}{float(ss.xi):>14.6f}{float(ss.F_err):>12.4f}{float(ss.F_en):>12.4f}")
     for m in models:
         s = summary[m]["end_steady"]
-        lines.append(f"  {m + ' model':14s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}")
+        mark = "" if summary[m]["settled"] else "   (not settled)"
+        lines.append(f"  {m + ' model':14s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}{mark}")
     for m in models:
         s = summary[m]
-        div = f"DIVERGED at t = {s['t_diverged']:.4g} s" if s["diverged"] else "no divergence"
-        lines.append(f"{m}: dt = {s['dt']:g} s, {s['wall_s_incl_compile']:.2f} s wall (incl. compile), {div}")
+        if s["diverged"]:
+            state = f"DIVERGED at t = {s['t_diverged']:.4g} s"
+        elif not s["settled"]:
+            state = f"bounded but NOT settled ({s['not_settled_because']})"
+        else:
+            state = "no divergence, settled"
+        lines.append(f"{m}: dt = {s['dt']:g} s, {s['wall_s_incl_compile']:.2f} s wall (incl. compile), {state}")
     lines.append(f"wrote {plot}, summary.json and scenario.toml to {args.out}")
     summary["text"] = lines
     return summary
@@ -209,65 +254,70 @@ def base_is_paper(raw) -> bool:
     return not raw.get("params") and raw.get("base", "paper") == "paper"
 
 
-def sweep_cmd(args, raw, scn) -> dict:
-    import matplotlib
+def _xi_plot(path, grid, names, sim, cf):
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    axs = fig.subplots(1, 2)
+    for ax, data, title in ((axs[0], sim, "simulated"), (axs[1], cf, "closed form")):
+        if len(names) == 1:
+            ax.plot(grid[names[0]], data, "o-")
+            ax.set_xlabel(names[0])
+            ax.set_ylabel("xi_ss [m]")
+        else:
+            m = ax.pcolormesh(grid[names[1]], grid[names[0]], data, shading="auto")
+            fig.colorbar(m, ax=ax, label="xi_ss [m]")
+            ax.set_xlabel(names[1])
+            ax.set_ylabel(names[0])
+        ax.set_title(f"steady xi in the defect, {title}")
+    fig.savefig(path, dpi=100)
+
+
+def sweep_cmd(args, raw, scn) -> dict:
     import numpy as np
 
     import cfc_jax
 
     from ._scenario import build_params
 
-    if not scn["grid"]:
-        raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
     p = build_params(scn)
     grid = {k: np.asarray(v) for k, v in scn["grid"].items()}
     res = cfc_jax.sweep(p, grid, model=scn["model"], t_final=scn["t_final"], dt=scn.get("dt"),
                         chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
                         progress=None if not args.quiet else False, integrator=scn["integrator"])
     names = list(grid)
-    plot = None
-    if len(names) >= 1:
-        idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
-        sim, cf = res.xi_ss[idx], res.closed_form["xi_ss"][idx]
-        fig, axs = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-        for ax, data, title in ((axs[0], sim, "simulated"), (axs[1], cf, "closed form")):
-            if len(names) == 1:
-                ax.plot(grid[names[0]], data, "o-")
-                ax.set_xlabel(names[0])
-                ax.set_ylabel("xi_ss [m]")
-            else:
-                m = ax.pcolormesh(grid[names[1]], grid[names[0]], data, shading="auto")
-                fig.colorbar(m, ax=ax, label="xi_ss [m]")
-                ax.set_xlabel(names[1])
-                ax.set_ylabel(names[0])
-            ax.set_title(f"steady xi in the defect, {title}")
-        plot = os.path.join(args.out, "xi_ss.png")
-        fig.savefig(plot, dpi=100)
-        plt.close(fig)
+    idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
+    plot = os.path.join(args.out, "xi_ss.png")
+    _xi_plot(plot, grid, names, res.xi_ss[idx], res.closed_form["xi_ss"][idx])
     dev = np.abs(res.xi_ss - res.closed_form["xi_ss"])
-    dev = np.where(np.isfinite(dev), dev, -1)
-    i = np.unravel_index(np.argmax(dev), dev.shape)
+    usable = np.isfinite(dev) & res.settled
     diverged = np.argwhere(res.diverged)
+    largest = None
+    if usable.any():
+        i = np.unravel_index(np.argmax(np.where(usable, dev, -np.inf)), dev.shape)
+        largest = {"value": float(dev[i]), "at": {k: float(grid[k][j]) for k, j in zip(names, i)}}
     summary = {
         "scenario": scn, "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
         "wall_s": res.info["wall_s"], "dt": res.info["dt"], "n_diverged": int(res.diverged.sum()),
+        "n_not_settled": int((~res.settled & ~res.diverged).sum()),
         "diverged": [{k: float(grid[k][j]) for k, j in zip(names, d)} | {"t": float(res.t_diverged[tuple(d)])}
                      for d in diverged[:20]],
-        "largest_xi_deviation": {"value": float(dev[i]), "at": {k: float(grid[k][j]) for k, j in zip(names, i)}},
-        "result": os.path.join(args.out, "sweep", "result.npz"), "plot": plot,
+        "largest_xi_deviation_settled": largest,
+        "result": os.path.join(args.out, "sweep", "result.npz"), "plot": plot, "code": cfc_jax.code_version(),
     }
-    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2, default=float))
-    at = ", ".join(f"{k}={v:.4g}" for k, v in summary["largest_xi_deviation"]["at"].items())
+    if largest is None:
+        dev_line = "  largest |xi_ss - closed form|: none to report (no combination settled without diverging)"
+    else:
+        at = ", ".join(f"{k}={v:.4g}" for k, v in largest["at"].items())
+        dev_line = f"  largest |xi_ss - closed form| over the settled runs = {largest['value']:.3g} m at {at}"
     lines = [f"cfc_jax sweep: {summary['n_combinations']} combinations ({' x '.join(str(len(v)) for v in grid.values())}"
              f" over {', '.join(names)}), {summary['computed']} computed now, {summary['wall_s']:.2f} s, "
              f"dt = {summary['dt']:g} s",
-             f"  largest |xi_ss - closed form| = {dev[i]:.3g} m at {at}",
+             dev_line,
              f"  diverged: {summary['n_diverged']}" + (" (first: " + ", ".join(
                  f"{k}={v:.4g}" for k, v in summary["diverged"][0].items()) + ")" if summary["diverged"] else ""),
-             f"wrote {summary['result']}" + (f", {plot}" if plot else "") + f" and summary.json to {args.out}"]
+             f"  bounded but not settled by t_final: {summary['n_not_settled']}",
+             f"wrote {summary['result']}, {plot} and summary.json to {args.out}"]
     summary["text"] = lines
     return summary
 
@@ -285,38 +335,32 @@ def optimize_cmd(args, raw, scn) -> dict:
     p = build_params(scn)
     cost = cfc_jax.tracking_cost(o.get("w_F", 1.0), o.get("w_xi", 2.4e7), o.get("w_u", 0.0),
                                  t_start=o.get("t_start", 3.5 if scn["t_final"] > 4 else 0.0))
-    progress_path = os.path.join(args.out, "optimize_progress.json")
-    done, history = 0, []
-    if os.path.exists(progress_path) and not args.force:
-        with open(progress_path) as f:
-            saved = json.load(f)
-        done, history = saved["step"], saved["history"]
-        p = p.replace(**saved["gains"])  # continue from the last saved gains
-
-    def save(k, loss, g):
-        history.append({"step": done + k + 1, "loss": loss, **g})
-        _atomic_write(progress_path, json.dumps({"step": done + k + 1, "gains": g, "history": history}))
-
-    remaining = max(0, steps - done)
     scenarios = {k: np.asarray(v) for k, v in o.get("scenarios", {}).items()} or None
-    if remaining:
-        res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=remaining,
-                                     t_final=scn["t_final"], dt=scn.get("dt"), aggregate=o.get("aggregate", "mean"),
-                                     progress=None if not args.quiet else False, callback=save)
-        # the callback saw the gains each step was taken from; record the final ones too
-        _atomic_write(progress_path, json.dumps({"step": steps, "gains": res.gains, "history": history}))
-        gains_final, loss, gnorm, div = res.gains, res.loss, res.grad_norm, res.diverged.tolist()
-    else:
-        with open(progress_path) as f:
-            gains_final = json.load(f)["gains"]
-        loss, gnorm, div = (history[-1]["loss"] if history else None), None, []
-    summary = {"scenario": scn, "gains": gains_final, "loss": loss, "grad_norm": gnorm, "steps": steps,
-               "resumed_from_step": done, "diverged_scenarios": div, "history": history}
-    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2, default=float))
-    gs = ", ".join(f"{k} = {v:.6g}" for k, v in gains_final.items())
-    lines = [f"cfc_jax optimize: {gs}; loss {loss:.6g}" + (f", |grad| {gnorm:.2g}" if gnorm is not None else "")
-             + (f" (resumed at step {done})" if done else ""),
-             f"wrote summary.json and scenario.toml to {args.out}"]
+    history = []
+
+    def record(k, loss, g):
+        history.append({"step": k + 1, "loss": loss, **g})
+
+    res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=steps,
+                                 t_final=scn["t_final"], dt=scn.get("dt"), aggregate=o.get("aggregate", "mean"),
+                                 progress=None if not args.quiet else False, callback=record,
+                                 checkpoint=os.path.join(args.out, "optimize_checkpoint.npz"))
+    done = res.info["resumed_from_step"]
+    hist = [{"step": i + 1, "loss": float(v), **{g: float(res.gain_history[g][i]) for g in gains}}
+            for i, v in enumerate(res.loss_history)]
+    summary = {"scenario": scn, "gains": res.gains, "loss": res.loss, "grad_norm": res.grad_norm, "steps": steps,
+               "steps_done": res.info["steps_done"], "stopped": res.info["stopped"], "resumed_from_step": done,
+               "diverged_scenarios": res.diverged.tolist(), "excluded_at_start": res.info["excluded_at_start"],
+               "history": hist, "code": res.info["code"]}
+    gs = ", ".join(f"{k} = {v:.6g}" for k, v in res.gains.items())
+    lines = [f"cfc_jax optimize: {gs}; loss {res.loss:.6g}, |grad| {res.grad_norm:.2g} after "
+             f"{res.info['steps_done']} of {steps} steps" + (f" (resumed at step {done})" if done else "")]
+    if res.info["stopped"]:
+        lines.append(f"  stopped early: {res.info['stopped']}")
+    if any(res.info["excluded_at_start"]):
+        lines.append(f"  scenarios set aside at the start (diverged or beyond the stability bound): "
+                     f"{[i for i, e in enumerate(res.info['excluded_at_start']) if e]}")
+    lines.append(f"wrote summary.json and scenario.toml to {args.out}")
     summary["text"] = lines
     return summary
 
@@ -358,7 +402,9 @@ def reproduce_cmd(args) -> dict:
             print(f"[reproduce] {what} ...", file=sys.stderr, flush=True)
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"{script} failed:\n{proc.stderr[-2000:]}")
+            last = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()] or ["(no message)"]
+            raise ScriptFailed(f"{script} failed with exit code {proc.returncode}: {last[-1].strip()} "
+                               f"(rerun: {' '.join(cmd[1:])})")
         pngs = sorted(os.path.relpath(os.path.join(d, f), args.out) for d, _, fs in os.walk(out) for f in fs
                       if f.endswith(".png"))
         rows.append({"figure": what, "folder": sub, "png": pngs, "wall_s": round(time.perf_counter() - t0, 1),
@@ -371,7 +417,6 @@ def reproduce_cmd(args) -> dict:
         index.append(f"| {r['figure']} | {files} | {nums} | {r['wall_s']} |")
     _atomic_write(os.path.join(args.out, "index.md"), "\n".join(index) + "\n")
     summary = {"figures": rows, "index": os.path.join(args.out, "index.md")}
-    _atomic_write(os.path.join(args.out, "summary.json"), json.dumps(summary, indent=2))
     lines = ["cfc_jax reproduce:"] + [f"  {r['figure']}: {len(r['png'])} PNG in {r['folder']}/ ({r['wall_s']} s)"
                                       for r in rows] + [f"wrote {summary['index']}"]
     summary["text"] = lines
@@ -393,44 +438,75 @@ def info_cmd(args) -> dict:
     return d
 
 
+def _run_command(args) -> dict:
+    from ._scenario import to_toml
+
+    if args.command == "info":
+        return info_cmd(args)
+    if args.command == "reproduce":
+        _x64(args)
+        summary = reproduce_cmd(args)
+    else:
+        raw, scn = _scenario(args)
+        if args.command == "simulate":  # record what runs, so --config out/scenario.toml reruns it
+            models = _simulate_models(args, raw, scn)
+            scn["model"] = models[0] if len(models) == 1 else "both"
+            raw["model"] = scn["model"]
+        text = to_toml(scn)
+        if args.print_config:
+            print(text, end="")
+            return {}
+        _x64(args)
+        _precheck(args, raw, scn)
+        _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
+        summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
+            args, raw, scn)
+    return summary
+
+
 def main(argv=None) -> int:
+    import warnings
+
     argv = sys.argv[1:] if argv is None else list(argv)
     ap = _parser()
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["simulate", *argv]
     args = ap.parse_args(argv)
-    from ._scenario import ScenarioError, to_toml
+    from ._scenario import ScenarioError
 
     try:
-        if args.command == "info":
-            summary = info_cmd(args)
-        elif args.command == "reproduce":
-            _x64(args)
-            summary = reproduce_cmd(args)
-        else:
-            raw, scn = _scenario(args)
-            text = to_toml(scn)
-            if args.print_config:
-                print(text, end="")
-                return 0
-            _x64(args)
-            _precheck(args, raw, scn)
-            _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
-            summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
-                args, raw, scn)
-    except (ScenarioError, UsageError) as e:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            summary = _run_command(args)
+        # Our own warnings (a scenario set aside, an optimization stopped early) are part of
+        # the result and are reported with it; numpy's and matplotlib's are not the user's.
+        ours = [str(w.message) for w in caught if "cfc_jax" in str(getattr(w, "filename", ""))
+                or str(w.message).startswith("optimize_gains")]
+        if ours:
+            summary["warnings"] = ours
+        if summary and args.command != "info":  # summary.json last: its presence marks a finished run
+            _atomic_write(os.path.join(args.out, "summary.json"),
+                          dumps({k: v for k, v in summary.items() if k != "text"}, indent=2, default=str) + "\n")
+    except (ScenarioError, UsageError, ValueError) as e:
+        # ValueError: validation inside the library (e.g. dt beyond the stability bound)
         print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:  # validation inside the library (e.g. dt beyond the stability bound)
-        print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
+    except OSError as e:  # disk full, read-only, permissions: one line naming the file
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"cfc-jax {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
+    except ScriptFailed as e:
+        print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"\ncfc-jax {args.command}: interrupted; rerun the same command to continue from what was saved.",
               file=sys.stderr)
         return 130
-    text = summary.pop("text", [])
+    if not summary:
+        return 0
+    text = summary.pop("text", []) + [f"warning: {m}" for m in summary.get("warnings", [])]
     if getattr(args, "json", False):
-        print(json.dumps(summary, indent=2, default=str))
+        print(dumps(summary, indent=2, default=str))
     else:
         print("\n".join(text))
     return 0

@@ -176,7 +176,7 @@ def edge_jump(p: Params, h=None):
     r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
     state (``xi = 0``, pressing).
 
-    In contact, eq (45) solved for ``c_n'`` (``cfc_jax._controller.reduced_normal_rate``)
+    In contact, eq (45) solved for ``c_n'`` (``cfc_jax._closed_loop.reduced_normal_rate``)
     carries the surface rate through with the factor
     ``alpha = k_FV k_e / (k_FV k_e + k_c)``: the derivative term ``k_FV F_err'`` of eq (27)
     answers a step of the surface with a step of the tool, ``alpha`` times as large. Eq

@@ -6,7 +6,7 @@ the integration whatever ``x'`` does not need.
 
 ``reduced`` (section 4, Figs 10-12 and Fig 14's analytic curves): exact model
 cancellation. The tangential error obeys eq (39); the normal direction is the
-constraint ``U_n = U_v`` (eq 45) solved for ``c_n'`` (MODEL_NOTES section 4), which
+constraint ``U_n = U_v`` (eq 45) solved for ``c_n'`` (``reduced_normal_rate``; docs/model_notes.md section 4), which
 covers case 1, 3 (in contact) and case 2 (off contact) with one formula.
 
 ``full`` (section 5.2, Fig 13): the joint-space plant of eq (1) with eqs (65)-(73)
@@ -24,7 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from . import _manipulator as man
-from ._controller import combined_force_control, reduced_normal_rate, tangential_reference
+from ._controller import combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params
 from ._trajectory import desired_force, desired_tangential
@@ -43,6 +43,27 @@ class FullState(NamedTuple):
     w2: object  # () joint rate [rad/s]
     F_f: object  # () filtered normal force [N]
     F_f_dot: object  # () its rate [N/s]: the estimate of F_en'
+
+
+def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
+    r"""``c_n'`` [m/s] from the constraint ``U_n = U_v`` (eq 45), the reduced model.
+
+    With the exact force ``F_en = k_e phi(c_n - s)``, ``F_en' = k_e chi (c_n' - s')``
+    where ``chi = phi'`` (1 in contact, 0 off it, a sigmoid when smoothed), so eq 45 is
+    linear in ``c_n'``:
+
+    .. math::
+        c_n' = \frac{k_{FP}\tilde F_{en} + k_{FV}(\dot F_{end} + k_e\chi\dot s)
+               - k_k\xi + k_c\dot\xi_0}{k_{FV} k_e \chi + k_c}
+
+    In contact this is eq (59) (``s' = 0`` inside a flat defect); off contact eq (51).
+    The nominal surface is ``c_n_nom = 0``.
+    """
+    xi0 = F_d / p.k_e
+    xi0_dot = F_d_dot / p.k_e
+    xi = c_n - xi0
+    num = p.k_FP * (F_d - F_en) + p.k_FV * (F_d_dot + p.k_e * chi * s_dot) - p.k_k * xi + p.k_c * xi0_dot
+    return num / (p.k_FV * p.k_e * chi + p.k_c)
 
 
 def reduced(p: Params, t, x: ReducedState):

@@ -44,24 +44,3 @@ def tangential_reference(p: Params, pos_d, vel_d, acc_d, c_tau, v_tau):
     r"""Tangential part of ``beta`` (eq 23, with the error rate where the paper writes
     ``K_V c_tau'``): ``c_tau_d'' + k_V (c_tau_d' - c_tau') + k_P (c_tau_d - c_tau)`` [m/s^2]."""
     return acc_d + p.k_V * (vel_d - v_tau) + p.k_P * (pos_d - c_tau)
-
-
-def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
-    r"""``c_n'`` [m/s] from the constraint ``U_n = U_v`` (eq 45), the reduced model.
-
-    With the exact force ``F_en = k_e phi(c_n - s)``, ``F_en' = k_e chi (c_n' - s')``
-    where ``chi = phi'`` (1 in contact, 0 off it, a sigmoid when smoothed), so eq 45 is
-    linear in ``c_n'``:
-
-    .. math::
-        c_n' = \frac{k_{FP}\tilde F_{en} + k_{FV}(\dot F_{end} + k_e\chi\dot s)
-               - k_k\xi + k_c\dot\xi_0}{k_{FV} k_e \chi + k_c}
-
-    In contact this is eq (59) (``s' = 0`` inside a flat defect); off contact eq (51).
-    The nominal surface is ``c_n_nom = 0``.
-    """
-    xi0 = F_d / p.k_e
-    xi0_dot = F_d_dot / p.k_e
-    xi = c_n - xi0
-    num = p.k_FP * (F_d - F_en) + p.k_FV * (F_d_dot + p.k_e * chi * s_dot) - p.k_k * xi + p.k_c * xi0_dot
-    return num / (p.k_FV * p.k_e * chi + p.k_c)

@@ -17,9 +17,13 @@ Known optimum (tested): for the steady-state window cost of the reduced model,
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
-import sys
+import os
 import time
+import warnings
+import zipfile
 from collections.abc import Callable
 from typing import Any
 
@@ -28,31 +32,61 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._params import ARRAY_FIELDS, Params, suggest
-from ._rollout import Rollout, resolve_dt, simulate
+from ._closed_loop import MODELS
+from ._io import Progress, code_version, write_npz
+from ._params import ARRAY_FIELDS, Params, check_choice, suggest
+from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, simulate
+from ._stability import max_stable_dt
+
+AGGREGATES = ("mean", "worst", "cvar")
 
 
-def tracking_cost(w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None) -> Callable[[Rollout], jax.Array]:
+class TrackingCost:
     r"""Time mean of ``w_F F_err^2 + w_xi xi^2 + w_u U_F^2`` over ``t_start <= t <= t_end``.
 
     Units: ``w_F`` [1/N^2], ``w_xi`` [1/m^2], ``w_u`` [1/N^2] make the cost dimensionless.
     Samples that are NaN (after a divergence) are left out of the mean; use the
-    rollout's ``diverged`` flag to exclude the run (``optimize_gains`` does).
+    rollout's ``diverged`` flag to exclude the run (``optimize_gains`` does). The window
+    is an attribute, so ``optimize_gains`` refuses a window that holds no saved sample.
     """
 
-    def cost(r: Rollout):
-        t = r.t
-        m = t >= t_start
-        if t_end is not None:
-            m = m & (t <= t_end)
-        val = w_F * r.F_err**2 + w_xi * r.xi**2
-        if not (isinstance(w_u, (int, float)) and w_u == 0):
-            val = val + w_u * r.U_F**2
+    def __init__(self, w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None):
+        for name, w in (("w_F", w_F), ("w_xi", w_xi), ("w_u", w_u)):
+            if not isinstance(w, jax.core.Tracer):
+                v = np.asarray(w, dtype=float)
+                if v.shape != () or not np.isfinite(v) or v < 0:
+                    raise ValueError(f"tracking_cost: {name} must be a finite number >= 0, got {w!r}.")
+        for name, t in (("t_start", t_start), ("t_end", t_end)):
+            if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)):
+                raise ValueError(f"tracking_cost: {name} must be a finite number of seconds, got {t!r}.")
+        if t_end is not None and t_end < t_start:
+            raise ValueError(f"tracking_cost: t_end={t_end} s is before t_start={t_start} s.")
+        self.w_F, self.w_xi, self.w_u, self.t_start, self.t_end = w_F, w_xi, w_u, t_start, t_end
+
+    def window_mask(self, t):
+        m = t >= self.t_start
+        if self.t_end is not None:
+            m = m & (t <= self.t_end)
+        return m
+
+    def __call__(self, r: Rollout):
+        m = self.window_mask(r.t)
+        val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2
+        if not (isinstance(self.w_u, (int, float)) and self.w_u == 0):
+            val = val + self.w_u * r.U_F**2
         m = m & jnp.isfinite(val)
         total = jnp.sum(jnp.where(m, val, 0.0))
         return total / jnp.maximum(jnp.sum(m.astype(val.dtype)), 1.0)
 
-    return cost
+    def __repr__(self):
+        return (f"tracking_cost(w_F={self.w_F!r}, w_xi={self.w_xi!r}, w_u={self.w_u!r}, t_start={self.t_start!r}, "
+                f"t_end={self.t_end!r})")
+
+
+def tracking_cost(w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None) -> TrackingCost:
+    r"""Time mean of ``w_F F_err^2 + w_xi xi^2 + w_u U_F^2`` over ``t_start <= t <= t_end``
+    (a ``TrackingCost``; weights must be ``>= 0``)."""
+    return TrackingCost(w_F, w_xi, w_u, t_start, t_end)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +98,9 @@ class OptimizeResult:
     (the loss at each step's gains, before its update); ``grad_norm``: norm of the
     final gradient w.r.t. the log-gains; ``scenario_losses`` ``(S,)`` and
     ``diverged`` ``(S,)`` at the final gains (diverged scenarios are left out of the
-    aggregate and reported here); ``wall_s``.
+    aggregate and reported here); ``wall_s``; ``info``: the settings, ``resumed_from_step``,
+    ``steps_done``, ``stopped`` (why it ended early, or ``None``), ``excluded_at_start``
+    and the code version.
     """
 
     params: Params
@@ -115,7 +151,7 @@ def _aggregate(losses, ok, how: str, alpha: float):
         top = jax.lax.top_k(jnp.where(ok, losses, -jnp.inf), k)[0]
         topok = jnp.isfinite(top)
         return jnp.sum(jnp.where(topok, top, 0.0)) / jnp.maximum(jnp.sum(topok.astype(top.dtype)), 1.0)
-    raise ValueError(f"aggregate must be 'mean', 'worst' or 'cvar', got {how!r}.")
+    check_choice("aggregate", how, AGGREGATES)
 
 
 def _check_names(names, what):
@@ -125,8 +161,9 @@ def _check_names(names, what):
 
 
 def make_loss(params: Params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha):
-    """``loss(log_gains) -> (objective, (aggregate, scenario_losses, diverged))``, pure and
-    differentiable; ``objective`` is the aggregate, or ``inf`` while a scenario diverges."""
+    """``loss(log_gains, exclude) -> (objective, (aggregate, scenario_losses, diverged))``,
+    pure and differentiable. ``objective`` is the aggregate over the healthy scenarios,
+    or ``inf`` while a scenario not in ``exclude`` ``(S,)`` diverges."""
     scen = {k: jnp.asarray(v) for k, v in (scenarios or {}).items()}
 
     def one(log_g, sc):
@@ -135,20 +172,96 @@ def make_loss(params: Params, cost, gains, model, scenarios, t_final, dt, save_e
         c = cost(r)
         return jnp.where(r.diverged, 0.0, c), r.diverged
 
-    def loss(log_g):
+    def loss(log_g, exclude):
         if scen:
             losses, div = jax.vmap(one, in_axes=(None, 0))(log_g, scen)
         else:
             l0, d0 = one(log_g, {})
             losses, div = l0[None], d0[None]
-        healthy = _aggregate(losses, ~div, aggregate, cvar_alpha)
-        # The objective is +inf once any scenario diverges, so a line search never steps
-        # into divergence (numerical or physical) to shed that scenario's cost; its
-        # gradient comes from the healthy scenarios only and stays finite.
-        objective = jnp.where(jnp.any(div), jnp.inf, healthy)
+        healthy = _aggregate(losses, ~div & ~exclude, aggregate, cvar_alpha)
+        # The objective is +inf once a scenario that was healthy at the start diverges,
+        # so a line search never steps into divergence (numerical or physical) to shed
+        # that scenario's cost; its gradient comes from the healthy scenarios only and
+        # stays finite (the rollout's NaN are constants: see Rollout).
+        objective = jnp.where(jnp.any(div & ~exclude), jnp.inf, healthy)
         return objective, (healthy, losses, div)
 
     return loss
+
+
+def _n_scenarios(scenarios) -> int:
+    if not scenarios:
+        return 1
+    return int(np.shape(next(iter(scenarios.values())))[0])
+
+
+def _check_scenarios(params: Params, scenarios) -> dict:
+    if scenarios is None:
+        return {}
+    if not isinstance(scenarios, dict):
+        raise ValueError(f"scenarios must be a dict {{field: (S,) values}}, got {type(scenarios).__name__}.")
+    _check_names(scenarios.keys(), "scenarios")
+    out, sizes = {}, set()
+    for k, v in scenarios.items():
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"scenarios[{k!r}] must be a 1-D array of numbers, got {v!r}.") from None
+        if a.ndim != 1 or a.size == 0:
+            raise ValueError(f"scenarios[{k!r}] must be a non-empty 1-D array, got shape {a.shape}.")
+        params.replace(**{k: a})  # validates every value, naming the field
+        out[k] = a
+        sizes.add(a.size)
+    if len(sizes) > 1:
+        raise ValueError(f"scenarios must all have one length, got lengths {sorted(sizes)}.")
+    return out
+
+
+def _check_bounds(bounds, gains) -> dict:
+    bounds = dict(bounds or {})
+    _check_names(bounds.keys(), "bounds")
+    for g, b in bounds.items():
+        if g not in gains:
+            raise ValueError(f"bounds names {g!r}, which is not among the gains {gains}.")
+        try:
+            lo, hi = (float(v) for v in b)
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds[{g!r}] must be a pair (lo, hi), got {b!r}.") from None
+        if not (0 < lo <= hi and math.isfinite(hi)):
+            raise ValueError(f"bounds[{g!r}] = ({lo:g}, {hi:g}) must satisfy 0 < lo <= hi < inf "
+                             "(gains are optimized as logarithms).")
+        bounds[g] = (lo, hi)
+    return bounds
+
+
+def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode, steps,
+              state_def) -> str:
+    ident = dict(params={k: np.asarray(getattr(params, k)).tolist() for k in ARRAY_FIELDS}, profile=params.profile,
+                 cost=repr(cost) if isinstance(cost, TrackingCost) else getattr(cost, "__qualname__", repr(cost)),
+                 gains=list(gains), model=model, scenarios={k: v.tolist() for k, v in scenarios.items()},
+                 t_final=t_final, dt=dt, save_every=save_every, aggregate=aggregate, cvar_alpha=cvar_alpha,
+                 mode=mode, optimizer=state_def, dtype=str(jnp.result_type(float)), code=code_version())
+    ident["code"] = {k: v for k, v in ident["code"].items() if k != "commit"}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _load_checkpoint(path, ident, treedef, n_leaves):
+    why = None
+    try:
+        with np.load(path) as z:
+            if str(z["identity_sha256"]) != ident:
+                why = "it belongs to another optimization (other parameters, gains, cost, settings or code)"
+            else:
+                leaves = [np.asarray(z[f"state_{i}"]) for i in range(n_leaves)]
+                saved = dict(x=np.asarray(z["x"]), step=int(z["step"]), exclude=np.asarray(z["exclude"]),
+                             losses=z["losses"].tolist(), hist=[np.asarray(h) for h in z["gain_history"]])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        why = f"it cannot be read ({type(e).__name__}: {e})"
+    if why:
+        raise ValueError(f"checkpoint file {path} cannot be resumed: {why}. Delete it, or use another path "
+                         "(the CLI: --force) to start over.")
+    saved["state"] = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in leaves])
+    return saved
 
 
 def optimize_gains(
@@ -161,13 +274,14 @@ def optimize_gains(
     optimizer: optax.GradientTransformation | None = None,
     bounds: dict | None = None,
     t_final: float = 10.0,
-    dt: float | None = None,
+    dt: float | str | None = None,
     save_every: int = 10,
     aggregate: str = "mean",
     cvar_alpha: float = 0.25,
     mode: str = "reverse",
     progress: bool | None = None,
     callback: Callable[[int, float, dict], Any] | None = None,
+    checkpoint: str | None = None,
 ) -> OptimizeResult:
     """Minimize ``cost(simulate(params with gains))`` over ``gains`` by gradient descent.
 
@@ -176,43 +290,103 @@ def optimize_gains(
       cost: ``Rollout -> scalar``, e.g. ``tracking_cost(w_F, w_xi)``.
       gains: names of ``Params`` fields to optimize; they must be positive (they are
         optimized as ``log`` values, so they stay positive).
-      model, t_final, dt, save_every: as in ``simulate`` (``dt`` checked against the
-        stability bound at the start point; ``None`` picks it there).
+      model, t_final, dt, save_every: as in ``simulate``. ``dt`` is fixed for the whole
+        optimization (``None``: the model's default; ``"auto"``: from the stability bound
+        at the start) and checked against the bound at the start and at every accepted
+        iterate for every scenario: an iterate beyond it stops the optimization at the
+        previous one, with the reason in ``info["stopped"]`` and a warning.
       scenarios: ``{field: (S,) values}``; the loss aggregates the ``S`` scenarios,
-        vmapped inside the loss. Diverged scenarios are excluded and reported.
+        vmapped inside the loss. Scenarios that diverge at the start are excluded (and
+        reported in ``diverged``); if all do, ``ValueError``. A scenario healthy at the
+        start that diverges makes the objective infinite, so no step is taken into it.
       aggregate: ``"mean"``, ``"worst"`` (minimax) or ``"cvar"`` (mean of the worst
         ``cvar_alpha`` fraction).
-      steps: optimizer iterations (an L-BFGS iteration runs a line search: several rollouts).
+      steps: optimizer iterations, ``>= 0`` (an L-BFGS iteration runs a line search:
+        several rollouts).
       optimizer: an optax transformation on the log-gains (default ``default_optimizer()``,
         L-BFGS; ``adam_optimizer(steps)`` for rough losses).
-      bounds: ``{gain: (lo, hi)}``; after each update the log-gain is clipped into range.
+      bounds: ``{gain: (lo, hi)}`` with ``0 < lo <= hi``; after each update the log-gain
+        is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``) or ``"forward"`` (``jax.jacfwd``,
         cheaper in memory for a few gains).
       progress: print loss and gains per step on a terminal (default: if stderr is one).
-      callback: ``callback(step, loss, gains)`` after each step.
+      callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
+        the step started from, ``gains`` after its update.
+      checkpoint: a ``.npz`` path. After every step the iterate, the optimizer's whole
+        state (L-BFGS memory and line-search state included), the excluded scenarios
+        and the histories are written there atomically; a call with the same arguments
+        and an existing file continues from it, and gives the same result, bit for bit,
+        as a run that was never interrupted (same code, same machine). A file from
+        another optimization or a damaged one is refused, naming it.
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
-    _check_names((scenarios or {}).keys(), "scenarios")
-    if mode not in ("reverse", "forward"):
-        raise ValueError(f"mode must be 'reverse' or 'forward', got {mode!r}.")
+    if not gains or len(set(gains)) != len(gains):
+        raise ValueError(f"gains must name distinct fields, got {gains}.")
+    check_choice("model", model, MODELS)
+    check_choice("mode", mode, ("reverse", "forward"))
+    check_choice("aggregate", aggregate, AGGREGATES)
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"steps must be a whole number >= 0, got {steps!r}.")
+    if not (0 < float(cvar_alpha) <= 1):
+        raise ValueError(f"cvar_alpha must be in (0, 1], got {cvar_alpha!r}.")
+    check_unbatched(params, "optimize_gains")
+    scenarios = _check_scenarios(params, scenarios)
     g0 = np.array([float(getattr(params, g)) for g in gains])
     if np.any(g0 <= 0):
         raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
-    dt = resolve_dt(params, model, "rk4", t_final, dt, True)
-    bounds = bounds or {}
-    _check_names(bounds.keys(), "bounds")
+    bounds = _check_bounds(bounds, gains)
+    t_final = float(t_final)
+    dt = resolve_dt(params, model, "rk4", t_final if t_final > 0 else 1.0, dt, False)
+    t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    if isinstance(cost, TrackingCost):
+        ts = np.arange(n_seg + 1) * save_every * dt
+        if not np.any(np.asarray(cost.window_mask(ts))):
+            raise ValueError(f"the cost window t in [{cost.t_start:g}, {cost.t_end if cost.t_end is not None else t_final:g}]"
+                             f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
+    n_scen = _n_scenarios(scenarios)
+    scen_params = [params.replace(**{k: float(v[i]) for k, v in scenarios.items()}) for i in range(n_scen)]
+
+    def check_stable(gvals, skip=()) -> str | None:
+        for i, q in enumerate(scen_params):
+            if i in skip:
+                continue
+            q = q.replace(**dict(zip(gains, (float(v) for v in gvals))))
+            bound = max_stable_dt(q, model, "rk4", t_final)[0]
+            if dt > bound:
+                where = f" in scenario {i}" if scenarios else ""
+                gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))
+                return f"dt={dt:g} s exceeds the stability bound {bound:.4g} s at {gs}{where}"
+        return None
+
+    # Scenarios whose step is already beyond the stability bound at the start cannot be
+    # trusted (they diverge, or oscillate without diverging): they are set aside.
+    unstable0 = [i for i in range(n_scen) if check_stable(g0, skip=[j for j in range(n_scen) if j != i])]
+    if len(unstable0) == n_scen:
+        raise ValueError(f"at the start gains {check_stable(g0)}; give a smaller dt (or dt='auto').")
+    if unstable0:
+        warnings.warn(f"optimize_gains: scenario(s) {unstable0} set aside: at the start gains dt={dt:g} s is beyond "
+                      "their stability bound.", RuntimeWarning, stacklevel=2)
+    if model == "full":
+        for q in scen_params:
+            check_workspace(q, t_final)
     lo = np.array([math.log(bounds[g][0]) if g in bounds else -np.inf for g in gains])
     hi = np.array([math.log(bounds[g][1]) if g in bounds else np.inf for g in gains])
     loss = make_loss(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha)
+    try:
+        out = jax.eval_shape(lambda x: loss(x, jnp.zeros((n_scen,), bool)), jnp.zeros(len(gains)))
+    except TypeError as e:
+        raise ValueError(f"cost must map a Rollout to a scalar: {e}") from None
+    if out[1][1].shape != (n_scen,):
+        raise ValueError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
     opt = optimizer or default_optimizer()
 
     if mode == "reverse":
         vg = jax.value_and_grad(loss, has_aux=True)
     else:
-        def vg(x):
+        def vg(x, exclude):
             def f(y):
-                v, aux = loss(y)
+                v, aux = loss(y, exclude)
                 return v, (v, aux)
 
             grad, (v, aux) = jax.jacfwd(f, has_aux=True)(x)
@@ -220,41 +394,72 @@ def optimize_gains(
 
     lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
 
-    def value_fn(x):
-        return loss(x)[0]
-
     @jax.jit
-    def step(x, state):
-        (val, aux), g = vg(x)
+    def step(x, state, exclude, first):
+        (_, aux), g = vg(x, exclude)
+        healthy, _, div = aux
+        # at the start, the scenarios that diverge there are set aside for good
+        exclude = jnp.where(first, exclude | div, exclude)
+        val = jnp.where(jnp.any(div & ~exclude), jnp.inf, healthy)
         # extra arguments feed a line search (L-BFGS); other transformations ignore them.
         # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
         with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
+            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=lambda y: loss(y, exclude)[0])
         x_new = jnp.clip(optax.apply_updates(x, updates), lo_j, hi_j)
-        return x_new, state, val, g, aux
+        return x_new, state, g, aux, exclude
 
     x = jnp.clip(jnp.log(jnp.asarray(g0)), lo_j, hi_j)
     state = opt.init(x)
-    show = sys.stderr.isatty() if progress is None else progress
-    losses, hist = [], []  # the aggregate over healthy scenarios, per step
+    exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
+    leaves, treedef = jax.tree_util.tree_flatten(state)
+    ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,
+                      int(steps), str(treedef))
+    losses, hist = [], []  # the aggregate over healthy scenarios at each step's start, and its gains
+    done = 0
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = _load_checkpoint(checkpoint, ident, treedef, len(leaves))
+        x, state, exclude = jnp.asarray(saved["x"]), saved["state"], jnp.asarray(saved["exclude"])
+        done, losses, hist = saved["step"], saved["losses"], saved["hist"]
+        if done > steps:
+            raise ValueError(f"checkpoint file {checkpoint} holds {done} steps, more than steps={steps}.")
+    bar = Progress(steps, progress, "optimize", "steps")
+    bar.update(done, skipped=True)
+    stopped = None
     t0 = time.perf_counter()
-    for k in range(int(steps)):
+    for k in range(done, int(steps)):
         x_prev = x
-        x, state, val, g, aux = step(x, state)
-        val = aux[0]
-        losses.append(float(val))
-        hist.append(np.exp(np.asarray(x_prev)))
-        gd = dict(zip(gains, np.exp(np.asarray(x_prev)).tolist()))
-        if show:
-            el = time.perf_counter() - t0
-            gs = " ".join(f"{n}={v:.5g}" for n, v in gd.items())
-            sys.stderr.write(f"\rstep {k + 1}/{steps}  loss {float(val):.6g}  {gs}  {(k + 1) / el:.1f} steps/s   ")
-            sys.stderr.flush()
+        x, state, g, aux, exclude = step(x, state, exclude, jnp.asarray(k == 0))
+        if k == 0 and bool(np.all(np.asarray(exclude))):
+            raise ValueError(
+                f"every scenario diverges at the start gains {dict(zip(gains, g0.tolist()))} (dt={dt:g} s): "
+                "nothing to optimize. Start from stabilizing gains or give a smaller dt."
+            )
+        val = float(aux[0])
+        gd_prev = np.exp(np.asarray(x_prev))
+        gd_new = np.exp(np.asarray(x))
+        if not np.all(np.isfinite(gd_new)):
+            stopped = f"the optimizer produced a non-finite update at step {k + 1}"
+        else:
+            stopped = check_stable(gd_new, skip=np.flatnonzero(np.asarray(exclude)).tolist())
+        if stopped:
+            x = x_prev
+            warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}; the gains of step {k} are kept.",
+                          RuntimeWarning, stacklevel=2)
+            break
+        losses.append(val)
+        hist.append(gd_prev)
+        if checkpoint is not None:
+            flat = jax.tree_util.tree_leaves(state)
+            write_npz(checkpoint, identity_sha256=np.array(ident), step=np.array(k + 1), x=np.asarray(x),
+                      exclude=np.asarray(exclude), losses=np.asarray(losses, dtype=float),
+                      gain_history=np.asarray(hist, dtype=float).reshape(len(hist), len(gains)),
+                      **{f"state_{i}": np.asarray(v) for i, v in enumerate(flat)})
+        bar.update(k + 1, extra=f"loss {val:.6g}  " + " ".join(f"{n}={v:.5g}" for n, v in zip(gains, gd_new)))
         if callback is not None:
-            callback(k, float(val), gd)
-    if show:
-        sys.stderr.write("\n")
-    (_, (val, sc_losses, div)), g = jax.jit(vg)(x)
+            callback(k, val, dict(zip(gains, gd_new.tolist())))
+    bar.close()
+    # the final point, through the same compiled step (its update is discarded)
+    _, _, g, (val, sc_losses, div), _ = step(x, state, exclude, jnp.asarray(False))
     wall = time.perf_counter() - t0
     final = dict(zip(gains, np.exp(np.asarray(x)).tolist()))
     return OptimizeResult(
@@ -268,7 +473,9 @@ def optimize_gains(
         diverged=np.asarray(div),
         wall_s=wall,
         info=dict(model=model, dt=dt, t_final=t_final, save_every=save_every, steps=steps, mode=mode,
-                  aggregate=aggregate, gains=gains, jax=jax.__version__),
+                  aggregate=aggregate, gains=gains, jax=jax.__version__, resumed_from_step=done,
+                  steps_done=len(losses), stopped=stopped, excluded_at_start=np.asarray(exclude).tolist(),
+                  code=code_version()),
     )
 
 

@@ -82,8 +82,17 @@ def _is_concrete(x: Any) -> bool:
 
 
 def suggest(name: str, choices=FIELDS) -> str:
-    close = difflib.get_close_matches(name, choices, n=3, cutoff=0.5)
+    choices = tuple(choices)
+    folded = [c for c in choices if c.lower() == str(name).lower()]
+    close = folded or difflib.get_close_matches(str(name), choices, n=3, cutoff=0.5)
     return f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+
+
+def check_choice(what: str, value, choices) -> None:
+    """``ValueError`` naming ``what`` unless ``value`` is one of ``choices`` (names exact, case included)."""
+    choices = tuple(choices)
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{what} must be one of {choices}, got {value!r}." + suggest(str(value), choices))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,9 +179,20 @@ class Params:
                     arr = np.asarray(value, dtype=float)
                 except (TypeError, ValueError):
                     raise ValueError(f"Params.{name} must be a number or an array, got {value!r}.") from None
+                if arr.size == 0:
+                    raise ValueError(f"Params.{name} is an empty array; give a number or a non-empty array.")
                 _check(name, arr)
                 value = jnp.asarray(value, dtype=jnp.result_type(float))
             object.__setattr__(self, name, value)
+        shapes = {k: np.shape(getattr(self, k)) for k in ARRAY_FIELDS}
+        try:
+            np.broadcast_shapes(*shapes.values())
+        except ValueError:
+            batched = {k: s for k, s in shapes.items() if s != ()}
+            raise ValueError(
+                "Params fields have shapes that do not broadcast together: "
+                + ", ".join(f"{k} {s}" for k, s in batched.items()) + "."
+            ) from None
         _check_joint(self)
 
     def replace(self, **fields) -> Params:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+# A bare Figure (no pyplot): drawing here never switches the caller's backend (a
+# notebook keeps its own) and needs no display; Figure.savefig renders with Agg.
 
 
 def _robust_ylim(ax, t, y, t_skip=0.3):
@@ -23,7 +23,8 @@ def _robust_ylim(ax, t, y, t_skip=0.3):
 def fig14(full, reduced=None, path=None, title="Section 5.2: combined force control"):
     """Panels a-f of Fig 14 from a full-model ``Rollout``, with the reduced model's
     curves overlaid (dashed) where given. Writes ``path`` (PNG) if given; returns the figure."""
-    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True, constrained_layout=True)
+    fig = Figure(figsize=(11, 10), layout="constrained")
+    axes = fig.subplots(3, 2, sharex=True)
     t = np.asarray(full.t)
     panels = [
         ("a) model-based control $u_m$ [N]", lambda r: r.u_m, ["$u_{m1}$", "$u_{m2}$"]),

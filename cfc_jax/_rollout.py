@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from typing import NamedTuple
 
 import jax
@@ -18,12 +19,17 @@ import numpy as np
 
 from . import _closed_loop
 from ._integrators import INTEGRATORS
-from ._params import Params, _is_concrete
+from ._params import ARRAY_FIELDS, Params, _is_concrete, check_choice
 from ._stability import max_stable_dt
 
 # A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
 DIVERGENCE_LIMIT = 1e8
 DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
+# The step counter is int32 (it indexes the time grid inside the scan).
+MAX_STEPS = 2**31 - 1
+# ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
+SETTLED_WINDOW = 0.1
+SETTLED_RTOL = 0.01
 
 
 class Rollout(NamedTuple):
@@ -38,7 +44,10 @@ class Rollout(NamedTuple):
     ``A beta + H E theta' + B`` (Fig 14a); ``F_et`` [N] the friction compensation
     (Fig 14b); ``u`` ``(T, 2)`` [N m] joint torques. ``diverged`` (bool, scalar) and
     ``t_diverged`` [s] (``inf`` if never): a run whose state left
-    ``|x| < DIVERGENCE_LIMIT`` or became non-finite; its samples from then on are NaN.
+    ``|x| < DIVERGENCE_LIMIT`` or became non-finite; its samples from then on are NaN
+    (``in_contact`` False). Those NaN are constants: no derivative flows through them,
+    so any cost that masks them (``jnp.where``) has a finite gradient.
+    A bounded run need not be at rest: ``cfc_jax.settled`` says whether it is.
     """
 
     t: jax.Array
@@ -67,21 +76,27 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
-def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int, monitor=None,
+def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int, monitor=None,
               checkpoint: bool = True):
     """The scan shared by ``simulate`` and ``sweep`` (unbatched, not jitted).
 
-    Runs ``n_seg * save_every`` steps and keeps the state every ``save_every`` steps.
-    ``monitor = (init, update)``, if given, folds every step's signals into an
-    accumulator: ``update(p, t, signals, acc) -> acc`` (skipped once diverged), so
-    peaks and integrals are exact at every step without storing every step.
+    Runs ``n_seg * save_every`` steps of size ``dt`` (a number or a traced scalar) and
+    keeps the state every ``save_every`` steps. ``monitor = (init, update)``, if given,
+    folds every step's signals into an accumulator: ``update(p, t, signals, acc) -> acc``
+    (skipped once diverged), so peaks and integrals are exact at every step without
+    storing every step.
 
-    Returns ``(ts, xs, diverged, t_diverged, acc)``; ``xs`` is NaN from divergence on.
+    Returns ``(ts, xs, bad_at, diverged, t_diverged, acc)``. ``xs`` holds finite states
+    only: from the divergence on, a run restarts from ``x0`` internally, and ``bad_at``
+    ``(T,)`` marks those samples; callers mask what they report with it. Keeping the
+    states finite is what keeps gradients finite: a NaN state would put ``0 * NaN``
+    into the derivative with respect to every parameter that the signals read.
     """
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     x0 = _closed_loop.initial_state(p, model)
     dtype = jnp.result_type(float)
+    dt = jnp.asarray(dt, dtype)
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
 
     def one_step(carry, _):
@@ -101,37 +116,57 @@ def integrate(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, 
 
     def segment(carry, _):
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every)
-        x, bad = carry[0], carry[1]
-        saved = jax.tree_util.tree_map(lambda v: jnp.where(bad, jnp.nan, v), x)
-        return carry, saved
+        return carry, (carry[0], carry[1])
 
     if checkpoint:
         segment = jax.checkpoint(segment)
     acc0 = None if monitor is None else monitor[0](p, rhs(p, jnp.zeros((), dtype), x0)[1])
     init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32), acc0)
-    (_, bad, t_bad, _, acc), xs = jax.lax.scan(segment, init, None, length=n_seg)
+    (_, bad, t_bad, _, acc), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
+    bad_at = jnp.concatenate([jnp.zeros((1,), bool), bad_at])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
-    return ts, xs, bad, t_bad, acc
+    return ts, xs, bad_at, bad, t_bad, acc
 
 
-def signals(p: Params, model: str, ts, xs) -> dict:
-    """The signals of ``Rollout`` at saved times ``ts`` and states ``xs``."""
+def signals(p: Params, model: str, ts, xs, bad_at=None) -> dict:
+    """The signals of ``Rollout`` at saved times ``ts`` and states ``xs``; NaN (``False``
+    for ``in_contact``) where ``bad_at`` marks a diverged sample."""
     rhs = _closed_loop.MODELS[model]
-    return jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
+    sig = jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
+    if bad_at is None:
+        return sig
+
+    def mask(v):
+        b = bad_at.reshape(bad_at.shape + (1,) * (v.ndim - 1))
+        return jnp.where(b, False if v.dtype == bool else jnp.nan, v)
+
+    return {k: mask(v) for k, v in sig.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("model", "integrator", "dt", "n_seg", "save_every", "checkpoint"))
-def _run(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int,
+@functools.partial(jax.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint"))
+def _run(p: Params, dt, *, model: str, integrator: str, n_seg: int, save_every: int,
          checkpoint: bool = True) -> Rollout:
-    ts, xs, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
-                                      checkpoint=checkpoint)
-    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs))
+    # dt is traced: a new step size reuses the compiled program (only the step count,
+    # which sets the scan length, is static).
+    ts, xs, bad_at, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
+                                              save_every=save_every, checkpoint=checkpoint)
+    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs, bad_at))
 
 
-def _all_concrete_scalars(p: Params) -> bool:
-    leaves = jax.tree_util.tree_leaves(p)
-    return all(_is_concrete(v) and np.ndim(v) == 0 for v in leaves)
+def _is_all_concrete(p: Params) -> bool:
+    return all(_is_concrete(v) for v in jax.tree_util.tree_leaves(p))
+
+
+def check_unbatched(p: Params, what: str = "simulate") -> None:
+    """Refuse a batched ``Params`` outside ``vmap`` with one line naming the field."""
+    for k in ARRAY_FIELDS:
+        shape = np.shape(getattr(p, k))
+        if shape != ():
+            raise ValueError(
+                f"{what} runs one parameter set, but params.{k} has shape {shape}: batch with jax.vmap "
+                f"(e.g. jax.vmap(lambda v: cfc_jax.simulate(p.replace({k}=v)))(values)) or use cfc_jax.sweep."
+            )
 
 
 def _nice_floor(x: float) -> float:
@@ -143,31 +178,146 @@ def _nice_floor(x: float) -> float:
     return 10.0 ** (e - 1) * 5.0
 
 
-def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt: float | None, check: bool) -> float:
-    """The step size ``simulate`` uses; raises if ``dt`` exceeds the stability bound."""
-    concrete = _all_concrete_scalars(p)
-    if dt is not None:
+def auto_dt(model: str, bound: float) -> float:
+    """The model's default step, or a round step at half the stability bound if smaller."""
+    return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
+
+
+def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool) -> float:
+    """The step size ``simulate`` uses; the same whatever transformation ``p`` went through.
+
+    ``None``: the model's default ``DEFAULT_DT[model]``. ``"auto"``: the default, or a
+    round step inside the linear stability bound if that is smaller; needs concrete
+    parameters, since a step size decides the number of steps. A number: itself. With
+    concrete parameters and ``check``, a step beyond the bound is refused.
+    """
+    concrete = _is_all_concrete(p)
+    if isinstance(dt, str):
+        if dt != "auto":
+            raise ValueError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.")
+        if not concrete:
+            raise ValueError(
+                "dt='auto' picks the step from the stability bound of concrete parameters, but these are traced "
+                "(inside jit, vmap or grad). Give dt as a number (cfc_jax.max_stable_dt(params, model) gives the "
+                "bound), so that every run of the batch uses the same step."
+            )
+        return auto_dt(model, max_stable_dt(p, model, integrator, t_final)[0])
+    if isinstance(dt, jax.core.Tracer):
+        raise ValueError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
+    dt = DEFAULT_DT[model] if dt is None else dt
+    try:
         dt = float(dt)
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}.")
-    if not concrete:
-        return DEFAULT_DT[model] if dt is None else dt
-    bound, (lam, label) = max_stable_dt(p, model, integrator, t_final)
-    if dt is None:
-        return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
-    if check and dt > bound:
-        raise ValueError(
-            f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s for these gains "
-            f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label}). Use dt <= {bound:.3g}."
-        )
+    except (TypeError, ValueError):
+        raise ValueError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.") from None
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}.")
+    if concrete and check:
+        bound, (lam, label) = max_stable_dt(p, model, integrator, t_final)
+        if dt > bound:
+            raise ValueError(
+                f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s for these gains "
+                f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label}). Use dt <= {bound:.3g}, or dt='auto'."
+            )
     return dt
+
+
+def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
+    """Refuse a desired path the two-link arm cannot follow (concrete parameters only).
+
+    The path of eq (77) over ``[0, t_final]`` at the nominal surface and at the deepest
+    point the tool is pressed to must lie inside the reachable annulus, away from the
+    singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
+    by ``|sin(q2 - q1)| >= min_sin``.
+    """
+    from ._environment import surface
+    from ._trajectory import desired_tangential
+
+    ts = np.linspace(0.0, t_final, 257)
+    x = np.asarray(desired_tangential(p, jnp.asarray(ts))[0], dtype=float)
+    deep = float(np.min(np.asarray(surface(p, jnp.asarray(x))))) + min(0.0, float(p.F_end) / float(p.k_e))
+    l1, l2 = float(p.l1), float(p.l2)
+    for y in (0.0, deep):
+        r = np.hypot(x, y)
+        # law of cosines: cos(q2 - q1) = (r^2 - l1^2 - l2^2) / (2 l1 l2)
+        c = (r**2 - l1**2 - l2**2) / (2 * l1 * l2)
+        out = np.abs(c) >= 1.0
+        if out.any():
+            i = int(np.argmax(out))
+            raise ValueError(
+                f"the desired path leaves the arm's workspace: at t = {ts[i]:.3g} s it asks for (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m, {r[i]:.4g} m from the base; the arm reaches {abs(l1 - l2):.4g} to "
+                f"{l1 + l2:.4g} m (check c0, v_max, t_c1..t_c4, l1, l2)."
+            )
+        s = np.sqrt(np.maximum(0.0, 1.0 - c**2))
+        if s.min() < min_sin:
+            i = int(np.argmin(s))
+            raise ValueError(
+                f"the desired path passes through a singular configuration: at t = {ts[i]:.3g} s, (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m puts the arm {'stretched' if c[i] > 0 else 'folded'} "
+                f"(|sin(q2 - q1)| = {s[i]:.2g} < {min_sin:g}), where the Jacobian cannot be inverted."
+            )
+
+
+def _mem_available() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return float("inf")
+
+
+def check_memory(n_bytes: float, what: str, hint: str) -> None:
+    """Refuse work whose arrays would not fit in the memory this machine has free."""
+    avail = _mem_available()
+    if n_bytes > 0.8 * avail:
+        raise ValueError(f"{what} would need about {n_bytes / 2**30:.3g} GiB of memory and "
+                         f"{avail / 2**30:.3g} GiB are free; {hint}.")
+
+
+def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
+    """Validate a horizon and a save interval; ``(t_final, n_steps, save_every, n_seg)``."""
+    try:
+        t_final = float(t_final)
+    except (TypeError, ValueError):
+        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.") from None
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.")
+    if t_final < dt * (1 - 1e-9):
+        raise ValueError(f"t_final={t_final:g} s is shorter than one step dt={dt:g} s.")
+    steps = t_final / dt
+    if steps > MAX_STEPS:
+        raise ValueError(f"t_final / dt = {steps:.3g} steps exceeds the {MAX_STEPS:,} steps one run can take "
+                         f"(and would take hours); use a larger dt or a shorter t_final.")
+    n_steps = max(1, int(round(steps)))
+    if save_every is None:
+        save_every = 1
+    if isinstance(save_every, bool) or not float(save_every).is_integer() or int(save_every) < 1:
+        raise ValueError(f"save_every must be a whole number >= 1, got {save_every!r}.")
+    save_every = int(save_every)
+    if save_every > n_steps:
+        raise ValueError(f"save_every={save_every} is more than the run's {n_steps} steps "
+                         f"(t_final={t_final:g} s, dt={dt:g} s): nothing after t = 0 would be saved.")
+    n_seg = math.ceil(n_steps / save_every)
+    run = n_seg * save_every
+    if run - n_steps > max(1, 0.01 * n_steps):
+        raise ValueError(
+            f"save_every={save_every} does not divide the run's {n_steps} steps: the horizon would stretch "
+            f"from {t_final:g} s to {run * dt:g} s. Use a save_every that divides {n_steps}, or adjust t_final."
+        )
+    return t_final, n_steps, save_every, n_seg
 
 
 def simulate(
     params: Params,
     model: str = "reduced",
     t_final: float = 10.0,
-    dt: float | None = None,
+    dt: float | str | None = None,
     save_every: int | None = None,
     integrator: str = "rk4",
     check_stability: bool = True,
@@ -176,37 +326,81 @@ def simulate(
     """Simulate the closed loop from the start of section 5 for ``t_final`` seconds.
 
     Args:
-      params: a ``Params`` (unbatched; ``vmap`` at the call site for batches).
+      params: a ``Params`` (unbatched; ``vmap`` at the call site for batches: a batched
+        ``Params`` passed directly is refused).
       model: ``"reduced"`` (section 4, exact cancellation) or ``"full"`` (section 5.2,
         nonlinear plant with measured-force controller).
-      t_final: horizon [s]; rounded to a whole number of saved samples.
-      dt: step [s]. ``None``: ``1e-3`` (reduced) / ``1e-4`` (full), halved further
-        where the stability bound requires (concrete parameters only).
+      t_final: horizon [s], at least one step; rounded to whole steps (and to whole
+        saved samples, refused if that would stretch it by more than 1 %).
+      dt: step [s]. ``None``: ``1e-3`` (reduced) / ``1e-4`` (full), whatever the
+        transformation. ``"auto"``: that default or a round step inside the stability
+        bound if smaller (concrete parameters only, since it decides the step count).
       save_every: keep every n-th step (``None``: every step).
       integrator: ``"rk4"`` or ``"euler"`` (first order).
       check_stability: with concrete parameters, refuse a ``dt`` beyond the linear
         stability bound (``cfc_jax.max_stable_dt``) with a ``ValueError`` naming it.
+        Under ``jit``/``vmap``/``grad`` the bound cannot be evaluated: a run that
+        diverges is flagged by ``diverged`` instead.
       checkpoint: under reverse-mode differentiation, store one state per saved sample
         and recompute the steps between (``jax.checkpoint``); memory then grows with the
         number of saved samples, not of steps. No effect on the forward run.
 
+    With concrete parameters the full model's desired path is also checked against the
+    arm's workspace (``check_workspace``), and the saved samples against free memory.
+
     Returns:
       a ``Rollout`` of ``T = n + 1`` samples at ``t = 0, save_every*dt, ...``.
     """
-    if model not in _closed_loop.MODELS:
-        raise ValueError(f"model must be one of {tuple(_closed_loop.MODELS)}, got {model!r}.")
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator must be one of {tuple(INTEGRATORS)}, got {integrator!r}.")
+    check_choice("model", model, _closed_loop.MODELS)
+    check_choice("integrator", integrator, INTEGRATORS)
     if not isinstance(params, Params):
         raise TypeError(f"params must be a cfc_jax.Params, got {type(params).__name__}.")
-    t_final = float(t_final)
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.")
-    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability)
-    n_steps = max(1, int(round(t_final / dt)))
-    save_every = 1 if save_every is None else int(save_every)
-    if save_every < 1:
-        raise ValueError(f"save_every must be >= 1, got {save_every}.")
-    n_seg = max(1, math.ceil(n_steps / save_every))
-    return _run(params, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
+    check_unbatched(params)
+    dt = resolve_dt(params, model, integrator, 1.0 if not _finite_pos(t_final) else float(t_final), dt,
+                    check_stability)
+    t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    n_fields = 14 if model == "reduced" else 26
+    check_memory((n_seg + 1) * n_fields * jnp.zeros((), float).dtype.itemsize * 2, "the saved samples",
+                 "save fewer samples (save_every)")
+    if model == "full" and _is_all_concrete(params):
+        check_workspace(params, t_final)
+    return _run(params, dt, model=model, integrator=integrator, n_seg=n_seg, save_every=save_every,
                 checkpoint=bool(checkpoint))
+
+
+def _finite_pos(x) -> bool:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return False
+    return math.isfinite(x) and x > 0
+
+
+def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rtol: float = SETTLED_RTOL) -> dict:
+    """Whether an (unbatched) run is at rest at its end: over the last ``window`` of it
+    the normal force and ``xi`` each stay within ``rtol`` of their scale
+    (``max(|F_end|, |F_en|)`` [N]; ``max(|xi|, |F_end| / k_e)`` [m]) and contact neither
+    starts nor ends. A diverged run is not settled. A bounded run that oscillates (the
+    tool bouncing on the surface, a slow approach) is not either.
+
+    Returns ``{"settled", "reason", "t_window", "F_en_range", "xi_range"}`` (plain Python).
+    """
+    t = np.asarray(rollout.t)
+    m = t >= t[-1] - window * (t[-1] - t[0]) - 1e-12
+    if bool(np.asarray(rollout.diverged)):
+        return {"settled": False, "reason": f"diverged at t = {float(rollout.t_diverged):.4g} s",
+                "t_window": [float(t[m][0]), float(t[-1])], "F_en_range": None, "xi_range": None}
+    F, xi, c = np.asarray(rollout.F_en)[m], np.asarray(rollout.xi)[m], np.asarray(rollout.in_contact)[m]
+    F_end, k_e = abs(float(params.F_end)), float(params.k_e)
+    dF, dxi = float(np.ptp(F)), float(np.ptp(xi))
+    sF = rtol * max(F_end, float(np.max(np.abs(F))), 1e-12)
+    sxi = rtol * max(float(np.max(np.abs(xi))), F_end / k_e, 1e-15)
+    reasons = []
+    if c.any() and not c.all():
+        reasons.append(f"contact made and lost {int(np.sum(c[1:] != c[:-1]))} times")
+    if dF > sF:
+        reasons.append(f"F_en varies by {dF:.3g} N (band {sF:.3g} N)")
+    if dxi > sxi:
+        reasons.append(f"xi varies by {dxi:.3g} m (band {sxi:.3g} m)")
+    return {"settled": not reasons, "reason": "; ".join(reasons) or None, "t_window": [float(t[m][0]), float(t[-1])],
+            "F_en_range": dF, "xi_range": dxi}

@@ -31,7 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from ._closed_loop import MODELS
+from ._integrators import INTEGRATORS
 from ._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, suggest
+
+BASES = {"paper": paper_params, "case_study": case_study_params}
+# "both" runs the two models side by side (simulate only)
+MODEL_CHOICES = (*MODELS, "both")
+AGGREGATES = ("mean", "worst", "cvar")
 
 try:  # Python >= 3.11
     import tomllib
@@ -58,6 +65,12 @@ def load_toml(path: str) -> dict:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ScenarioError(f"config file {path!r} does not exist.") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"config file {path!r} is a directory, not a TOML file.") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"config file {path!r} is not UTF-8 text ({e.reason} at byte {e.start}).") from None
+    except OSError as e:
+        raise ScenarioError(f"config file {path!r} cannot be read: {e.strerror or e}.") from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"config file {path!r} is not valid TOML: {e}.") from None
 
@@ -122,6 +135,11 @@ def resolve(raw: dict) -> dict:
     for k in raw:
         if k not in TOP and k not in SECTIONS:
             raise ScenarioError(f"unknown key {k!r} in the scenario." + _close(k, (*TOP, *SECTIONS)))
+    for sec in SECTIONS:
+        if sec in raw and not isinstance(raw[sec], dict):
+            raise ScenarioError(f"[{sec}] must be a table (name = value lines under [{sec}]), got {raw[sec]!r}.")
+    if "scenarios" in raw.get("optimize", {}) and not isinstance(raw["optimize"]["scenarios"], dict):
+        raise ScenarioError(f"[optimize.scenarios] must be a table, got {raw['optimize']['scenarios']!r}.")
     scn: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4"}
     for k, typ in TOP.items():
         if k in raw:
@@ -135,12 +153,9 @@ def resolve(raw: dict) -> dict:
             elif not isinstance(v, str):
                 raise ScenarioError(f"{k} must be a string, got {v!r}.")
             scn[k] = v
-    if scn["model"] not in ("reduced", "full"):
-        raise ScenarioError(f"model must be 'reduced' or 'full', got {scn['model']!r}.")
-    if scn["base"] not in ("paper", "case_study"):
-        raise ScenarioError(f"base must be 'paper' or 'case_study', got {scn['base']!r}.")
-    if scn["integrator"] not in ("rk4", "euler"):
-        raise ScenarioError(f"integrator must be 'rk4' or 'euler', got {scn['integrator']!r}.")
+    for key, choices in (("model", MODEL_CHOICES), ("base", tuple(BASES)), ("integrator", tuple(INTEGRATORS))):
+        if scn[key] not in choices:
+            raise ScenarioError(f"{key} must be one of {choices}, got {scn[key]!r}." + _close(str(scn[key]), choices))
     params = dict(raw.get("params", {}))
     for k, v in params.items():
         if k not in FIELDS:
@@ -172,6 +187,8 @@ def resolve(raw: dict) -> dict:
         typ = OPTIMIZE[k]
         if typ is float and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
             raise ScenarioError(f"optimize.{k} must be a finite number, got {v!r}.")
+        if typ is float and k.startswith("w_") and v < 0:
+            raise ScenarioError(f"optimize.{k} must be >= 0, got {v!r}.")
         if typ is int and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ScenarioError(f"optimize.{k} must be a positive integer, got {v!r}.")
         if typ is list and not (isinstance(v, list) and v and all(isinstance(g, str) for g in v)):
@@ -179,12 +196,18 @@ def resolve(raw: dict) -> dict:
     for g in opt.get("gains", []):
         if g not in ARRAY_FIELDS:
             raise ScenarioError(f"optimize.gains names an unknown parameter {g!r}." + _close(g, ARRAY_FIELDS))
-    if opt.get("aggregate", "mean") not in ("mean", "worst", "cvar"):
-        raise ScenarioError(f"optimize.aggregate must be 'mean', 'worst' or 'cvar', got {opt['aggregate']!r}.")
+    if opt.get("aggregate", "mean") not in AGGREGATES:
+        raise ScenarioError(f"optimize.aggregate must be one of {AGGREGATES}, got {opt['aggregate']!r}.")
+    if "scenarios" in opt:
+        opt["scenarios"] = dict(opt["scenarios"])
     for k, v in opt.get("scenarios", {}).items():
         if k not in ARRAY_FIELDS:
             raise ScenarioError(f"optimize.scenarios names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
         opt["scenarios"][k] = parse_axis(f"optimize.scenarios.{k}", v)
+        try:
+            build_params(scn).replace(**{k: np.asarray(opt["scenarios"][k])})
+        except ValueError as e:
+            raise ScenarioError(f"optimize.scenarios.{k}: {e}") from None
     sizes = {len(v) for v in opt.get("scenarios", {}).values()}
     if len(sizes) > 1:
         raise ScenarioError(f"optimize.scenarios lists must have one length, got lengths {sorted(sizes)}.")
@@ -193,7 +216,7 @@ def resolve(raw: dict) -> dict:
 
 
 def build_params(scn: dict) -> Params:
-    base = paper_params if scn.get("base", "paper") == "paper" else case_study_params
+    base = BASES[scn.get("base", "paper")]
     try:
         return base(**scn.get("params", {}))
     except ValueError as e:

@@ -11,12 +11,12 @@ chunks already written.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
-import sys
-import tempfile
 import time
+import zipfile
 from typing import Any, NamedTuple
 
 import jax
@@ -26,11 +26,23 @@ import numpy as np
 from . import _closed_loop
 from ._closed_form import peak_rate, steady_state
 from ._environment import in_defect
-from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, suggest
-from ._rollout import DEFAULT_DT, _nice_floor, integrate, signals
+from ._integrators import INTEGRATORS
+from ._io import Progress, code_version, write_json, write_npz
+from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, suggest
+from ._rollout import (
+    MAX_STEPS,
+    SETTLED_RTOL,
+    SETTLED_WINDOW,
+    auto_dt,
+    check_memory,
+    check_workspace,
+    integrate,
+    plan_steps,
+    signals,
+)
 from ._stability import max_stable_dt
 
-FORMAT = "cfc_jax.sweep/1"
+FORMAT = "cfc_jax.sweep/2"
 
 METRIC_UNITS = {
     "xi_ss": "m",
@@ -41,9 +53,14 @@ METRIC_UNITS = {
     "F_err_rms": "N",
     "contact_lost": "-",
     "settling_time": "s",
+    "settled": "bool",
     "diverged": "bool",
     "t_diverged": "s",
 }
+BOOL_METRICS = ("settled", "diverged")
+# Work a sweep may take before it is refused: sample-steps (about a day at the
+# reduced model's ~1e8 sample-steps/s on two cores; the full model is ~10x slower).
+MAX_SAMPLE_STEPS = 1e13
 CLOSED_FORM_UNITS = {
     "xi_ss": "m",
     "F_err_ss": "N",
@@ -63,34 +80,52 @@ class _Acc(NamedTuple):
     xi_ext: Any  # xi of largest magnitude in the defect [m]
     xi_dot_max: Any  # largest |xi'| in the defect [m/s]
     t_enter: Any  # first time in the defect [s]
+    # over the settling window (the last SETTLED_WINDOW of the run), every step:
+    F_lo: Any  # smallest and largest F_en [N]
+    F_hi: Any
+    xi_lo: Any  # smallest and largest xi [m]
+    xi_hi: Any
+    n_win: Any  # steps in the window
+    n_win_contact: Any  # of which in contact
 
 
-def _acc_init(p, sig):
-    z = jnp.zeros_like(sig["xi"])
-    return _Acc(z, z, z, z, z, z + jnp.inf)
+def _monitor(t_window: float):
+    def init(p, sig):
+        z = jnp.zeros_like(sig["xi"])
+        return _Acc(z, z, z, z, z, z + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, z, z)
 
+    def update(p, t, sig, acc: _Acc) -> _Acc:
+        m = in_defect(p, sig["c_tau"])
+        mf = m.astype(acc.n_def.dtype)
+        xi, F = sig["xi"], sig["F_en"]
+        w = t >= t_window
+        wf = w.astype(mf.dtype)
+        return _Acc(
+            n_def=acc.n_def + mf,
+            n_free=acc.n_free + mf * (~sig["in_contact"]).astype(mf.dtype),
+            sum_F2=acc.sum_F2 + mf * sig["F_err"] ** 2,
+            xi_ext=jnp.where(m & (jnp.abs(xi) > jnp.abs(acc.xi_ext)), xi, acc.xi_ext),
+            xi_dot_max=jnp.maximum(acc.xi_dot_max, mf * jnp.abs(sig["xi_dot"])),
+            t_enter=jnp.where(m & jnp.isinf(acc.t_enter), t, acc.t_enter),
+            F_lo=jnp.where(w, jnp.minimum(acc.F_lo, F), acc.F_lo),
+            F_hi=jnp.where(w, jnp.maximum(acc.F_hi, F), acc.F_hi),
+            xi_lo=jnp.where(w, jnp.minimum(acc.xi_lo, xi), acc.xi_lo),
+            xi_hi=jnp.where(w, jnp.maximum(acc.xi_hi, xi), acc.xi_hi),
+            n_win=acc.n_win + wf,
+            n_win_contact=acc.n_win_contact + wf * sig["in_contact"].astype(mf.dtype),
+        )
 
-def _acc_update(p, t, sig, acc: _Acc) -> _Acc:
-    m = in_defect(p, sig["c_tau"])
-    mf = m.astype(acc.n_def.dtype)
-    xi = sig["xi"]
-    return _Acc(
-        n_def=acc.n_def + mf,
-        n_free=acc.n_free + mf * (~sig["in_contact"]).astype(mf.dtype),
-        sum_F2=acc.sum_F2 + mf * sig["F_err"] ** 2,
-        xi_ext=jnp.where(m & (jnp.abs(xi) > jnp.abs(acc.xi_ext)), xi, acc.xi_ext),
-        xi_dot_max=jnp.maximum(acc.xi_dot_max, mf * jnp.abs(sig["xi_dot"])),
-        t_enter=jnp.where(m & jnp.isinf(acc.t_enter), t, acc.t_enter),
-    )
+    return init, update
 
 
 def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> dict:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
-    ts, xs, bad, t_bad, acc = integrate(
+    horizon = n_seg * save_every * dt
+    ts, xs, bad_at, bad, t_bad, acc = integrate(
         p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
-        monitor=(_acc_init, _acc_update),
+        monitor=_monitor((1.0 - SETTLED_WINDOW) * horizon - 0.5 * dt),
     )
-    sig = signals(p, model, ts, xs)
+    sig = signals(p, model, ts, xs, bad_at)
     xi = sig["xi"]
     xi_end = xi[-1]
     # settling: from entering the defect until xi stays within 2 % of its total change
@@ -110,6 +145,13 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     def ok_def(v):
         return jnp.where(bad | ~entered, nan, v)
 
+    # the same rule as cfc_jax.settled, evaluated at every step of the window
+    F_end = jnp.abs(p.F_end)
+    F_scale = SETTLED_RTOL * jnp.maximum(jnp.maximum(F_end, jnp.maximum(jnp.abs(acc.F_lo), jnp.abs(acc.F_hi))), 1e-12)
+    xi_scale = SETTLED_RTOL * jnp.maximum(jnp.maximum(jnp.abs(acc.xi_lo), jnp.abs(acc.xi_hi)), F_end / p.k_e)
+    contact_steady = (acc.n_win_contact == 0) | (acc.n_win_contact == acc.n_win)
+    is_settled = (~bad & contact_steady & (acc.F_hi - acc.F_lo <= F_scale) & (acc.xi_hi - acc.xi_lo <= xi_scale))
+
     return dict(
         xi_ss=ok(xi_end),
         F_err_ss=ok(sig["F_err"][-1]),
@@ -119,6 +161,7 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
         F_err_rms=ok_def(jnp.sqrt(acc.sum_F2 / n_def)),
         contact_lost=ok_def(acc.n_free / n_def),
         settling_time=ok_def(t_settle),
+        settled=is_settled,
         diverged=bad,
         t_diverged=t_bad,
     )
@@ -130,7 +173,7 @@ class SweepResult:
     an array of shape ``shape = tuple(len(v) for v in coords.values())``.
 
     Simulated (in the defect, see ``sweep``): ``xi_ss, F_err_ss, F_en_ss, xi_max,
-    xi_dot_max, F_err_rms, contact_lost, settling_time, diverged, t_diverged``;
+    xi_dot_max, F_err_rms, contact_lost, settling_time, settled, diverged, t_diverged``;
     ``closed_form``: the steady-state twins from ``steady_state`` and ``peak_rate``
     (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``). ``units`` maps every
     name to its unit; ``info`` records how the sweep was run.
@@ -158,64 +201,19 @@ class SweepResult:
         arrays.update({f"metric:{k}": v for k, v in self.metrics.items()})
         arrays.update({f"closed_form:{k}": v for k, v in self.closed_form.items()})
         meta = json.dumps({"format": FORMAT, "units": self.units, "info": self.info, "order": list(self.coords)})
-        _atomic_savez(path, meta=np.array(meta), **arrays)
+        write_npz(path, meta=np.array(meta), **arrays)
 
     @staticmethod
     def load(path: str) -> SweepResult:
-        with np.load(path) as z:
-            meta = json.loads(str(z["meta"]))
-            coords = {k: z[f"coord:{k}"] for k in meta["order"]}
-            metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric:")}
-            cf = {k[12:]: z[k] for k in z.files if k.startswith("closed_form:")}
+        try:
+            with np.load(path) as z:
+                meta = json.loads(str(z["meta"]))
+                coords = {k: z[f"coord:{k}"] for k in meta["order"]}
+                metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric:")}
+                cf = {k[12:]: z[k] for k in z.files if k.startswith("closed_form:")}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+            raise ValueError(f"{path} is not a cfc_jax sweep result ({type(e).__name__}: {e}).") from None
         return SweepResult(coords, metrics, cf, meta["units"], meta["info"])
-
-
-def _atomic_savez(path: str, **arrays) -> None:
-    # write beside the target, then rename: a reader never sees half a file
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-class _Progress:
-    """Combinations done, rate and time left on one line of stderr (only on a terminal)."""
-
-    def __init__(self, total: int, enabled: bool | None):
-        self.total = total
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
-        self.t0 = time.perf_counter()
-        self.done0 = None
-
-    def update(self, done: int, skipped: bool = False):
-        if self.done0 is None or skipped:
-            self.done0, self.t0 = done, time.perf_counter()
-        if not self.enabled:
-            return
-        el = time.perf_counter() - self.t0
-        rate = (done - self.done0) / el if el > 0 and done > self.done0 else float("nan")
-        left = (self.total - done) / rate if rate == rate and rate > 0 else float("nan")
-        eta = "--:--" if left != left else f"{int(left // 60):d}:{int(left % 60):02d}"
-        pct = 100.0 * done / self.total
-        rs = "" if rate != rate else f"{rate:,.0f} comb/s"
-        sys.stderr.write(f"\rsweep {done:,}/{self.total:,} combinations ({pct:5.1f} %)  {rs}  ETA {eta}   ")
-        if done >= self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 def _grid_axes(params: Params, grid: dict) -> dict:
@@ -244,24 +242,35 @@ def _fixed(params: Params, axes: dict) -> dict:
     return out
 
 
-def _sweep_dt(params, axes, model, integrator, t_final, dt, n_check=64):
-    """A step stable for every combination (linear bound), unless ``dt`` is given.
+def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64):
+    """The step: ``None`` picks one stable for every combination (linear bound); a given
+    ``dt`` is checked against the same bound unless ``check`` is False.
 
     The bound is evaluated on up to ``n_check`` combinations: every corner of the grid
     and a spread of interior points (the bound is not monotone in every field). Runs
-    that still diverge are reported by ``diverged``."""
-    if dt is not None:
-        return float(dt), None
+    that still diverge are reported by ``diverged``. For the full model the same
+    combinations are checked against the arm's workspace."""
     names = list(axes)
     corners = np.array(np.meshgrid(*[[0, len(axes[n]) - 1] for n in names], indexing="ij")).reshape(len(names), -1).T
     rng = np.random.default_rng(0)
     shape = [len(axes[n]) for n in names]
     extra = np.stack([rng.integers(0, s, size=max(0, n_check - len(corners))) for s in shape], axis=1)
-    bound = np.inf
+    bound, worst = np.inf, None
     for idx in np.concatenate([corners, extra]):
         p = params.replace(**{n: float(axes[n][i]) for n, i in zip(names, idx)})
-        bound = min(bound, max_stable_dt(p, model, integrator, t_final)[0])
-    return min(DEFAULT_DT[model], _nice_floor(0.5 * bound)), bound
+        if model == "full":
+            check_workspace(p, t_final)
+        b = max_stable_dt(p, model, integrator, t_final)[0]
+        if b < bound:
+            bound, worst = b, {n: float(axes[n][i]) for n, i in zip(names, idx)}
+    if dt is None:
+        return auto_dt(model, bound), bound
+    if check and dt > bound:
+        at = ", ".join(f"{k}={v:.4g}" for k, v in worst.items())
+        raise ValueError(f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s at {at}; "
+                         f"use dt <= {bound:.3g}, dt=None to pick one, or check_stability=False to flag "
+                         "the unstable combinations as diverged instead.")
+    return dt, bound
 
 
 def sweep(
@@ -276,6 +285,8 @@ def sweep(
     integrator: str = "rk4",
     n_save: int = 500,
     progress: bool | None = None,
+    check_stability: bool = True,
+    force: bool = False,
 ) -> SweepResult:
     """Simulate every combination of ``grid`` and reduce each run to design metrics.
 
@@ -285,18 +296,28 @@ def sweep(
         h, k_e``); the result has one axis per entry, in this order.
       model, t_final, integrator: as in ``simulate``.
       dt: step [s]; ``None`` picks one inside the linear stability bound of the grid.
+        A given ``dt`` beyond that bound is refused unless ``check_stability=False``.
       chunk_size: combinations per compiled batch (default ``min(N, 8192)``), rounded
-        up to a multiple of the device count; the last chunk is padded, so every chunk
-        runs the same compiled program.
+        up to a multiple of 16; the last chunk is padded, so every chunk runs the same
+        compiled program. The chunks of a store do not depend on the device count: a
+        sweep started on 2 host devices resumes on 1 and gives the same bits.
       devices: devices to shard each chunk over (default ``jax.local_devices()``). On a
         CPU, ``cfc_jax.use_host_devices(n)`` before any JAX work makes ``n`` of them.
       out: folder for a resumable sweep: ``manifest.json`` (grid, units, fixed
-        parameters), ``chunks/NNNNNN.npz`` written atomically, and ``result.npz`` at
-        the end. Rerunning the same call skips finished chunks; a different grid or
-        different fixed parameters for the same folder raise ``ValueError``.
+        parameters, the code that computes it), ``chunks/NNNNNN.npz`` written atomically,
+        and ``result.npz`` at the end. Rerunning the same call skips finished chunks; a
+        different grid, fixed parameters, code version, jax version or dtype for the
+        same folder raise ``ValueError``, and so does a damaged or foreign chunk file
+        (naming it).
       n_save: states kept per run for the settling time (its resolution is
         ``t_final / n_save``); peaks, RMS and contact fractions use every step.
       progress: progress line on stderr (default: only on a terminal).
+      check_stability: see ``dt``.
+      force: with ``out``, recompute every chunk (the store is started afresh).
+
+    Before any work the size of the job is estimated: a step count beyond what one
+    run can take, more than ``MAX_SAMPLE_STEPS`` sample-steps, or a chunk that would
+    not fit in free memory is refused with the figure.
 
     Metrics, in the defect (``cfc_jax._environment.in_defect``) unless named steady:
       ``xi_ss, F_err_ss, F_en_ss``: values at ``t_final`` (pick a horizon where the
@@ -304,40 +325,75 @@ def sweep(
       ``xi`` of largest magnitude; ``xi_dot_max``: largest ``|xi'|`` (what eq 55 bounds);
       ``F_err_rms``; ``contact_lost``: fraction of the defect passage out of contact;
       ``settling_time``: from entering the defect until ``xi`` stays within 2 % of its
-      change; ``diverged`` and ``t_diverged``. Metrics of diverged runs are NaN.
+      change; ``settled``: the run is at rest at its end, by the rule of
+      ``cfc_jax.settled`` checked at every step of the last 10 % (read the steady
+      metrics only where it holds); ``diverged`` and ``t_diverged``. Metrics of
+      diverged runs are NaN.
     """
-    if model not in _closed_loop.MODELS:
-        raise ValueError(f"model must be one of {tuple(_closed_loop.MODELS)}, got {model!r}.")
+    check_choice("model", model, _closed_loop.MODELS)
+    check_choice("integrator", integrator, INTEGRATORS)
+    if isinstance(n_save, bool) or not isinstance(n_save, (int, np.integer)) or n_save < 1:
+        raise ValueError(f"n_save must be a whole number >= 1, got {n_save!r}.")
+    if dt is not None:
+        try:
+            dt = float(dt)
+        except (TypeError, ValueError):
+            raise ValueError(f"dt must be a positive number of seconds or None, got {dt!r}.") from None
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}.")
+    try:
+        t_final = float(t_final)
+    except (TypeError, ValueError):
+        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.") from None
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.")
     axes = _grid_axes(params, grid)
     fixed = _fixed(params, axes)
-    t_final = float(t_final)
-    dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt)
-    n_steps = max(1, int(round(t_final / dt)))
-    save_every = max(1, n_steps // int(n_save))
-    n_seg = max(1, math.ceil(n_steps / save_every))
     shape = tuple(len(v) for v in axes.values())
     total = int(np.prod(shape))
+    dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability)
+    if t_final / dt > MAX_STEPS or total * t_final / dt > MAX_SAMPLE_STEPS:
+        raise ValueError(
+            f"this sweep would take {t_final / dt:.3g} steps (dt={dt:.3g} s) x {total:,} combinations = "
+            f"{total * t_final / dt:.3g} sample-steps, more than the {MAX_SAMPLE_STEPS:.0e} allowed (about a day "
+            "on two cores); narrow the grid (a stiff corner forces a small dt), or give a larger dt."
+        )
+    n_steps = max(1, int(round(t_final / dt)))
+    save_every = max(1, n_steps // min(int(n_save), n_steps))
+    t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
     devices = list(jax.local_devices()) if devices is None else list(devices)
     n_dev = len(devices)
-    chunk = min(total, 8192) if chunk_size is None else int(chunk_size)
-    if chunk < 1:
+    if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) < 1):
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
-    # Every chunk is padded to a multiple of LANES per device: XLA's CPU code then runs
-    # each sample through the same vector instructions whatever the chunk size (a scalar
-    # remainder loop rounds differently), so chunked and unchunked sweeps agree bit for bit.
-    chunk = n_dev * LANES * math.ceil(chunk / (n_dev * LANES))
+    chunk = min(total, 8192) if chunk_size is None else int(chunk_size)
+    # The stored chunks are multiples of LANES combinations, whatever the device count;
+    # each compiled batch is padded further to LANES per device. XLA's CPU code then
+    # runs each sample through the same vector instructions whatever the chunk size (a
+    # scalar remainder loop rounds differently), so chunked, unchunked and resumed
+    # sweeps on any number of devices agree bit for bit.
+    chunk = LANES * math.ceil(chunk / LANES)
+    batch = n_dev * LANES * math.ceil(chunk / (n_dev * LANES))
     n_chunks = math.ceil(total / chunk)
     dtype = str(jnp.result_type(float))
+    itemsize = jnp.zeros((), float).dtype.itemsize
+    state_dim = len(_closed_loop.initial_state(params, model))
+    # saved states and their signals, twice over for XLA's temporaries
+    check_memory(2.0 * batch * (n_seg + 1) * (state_dim + 16) * itemsize + 24.0 * total * itemsize,
+                 f"a chunk of {batch:,} runs x {n_seg + 1} saved samples", "give a smaller chunk_size or n_save")
 
+    code = code_version()
     identity = dict(
         format=FORMAT, model=model, integrator=integrator, t_final=t_final, dt=dt, n_seg=n_seg,
         save_every=save_every, chunk_size=chunk, dtype=dtype, profile=params.profile,
         grid={k: {"values": v.tolist(), "unit": UNITS[k]} for k, v in axes.items()},
         fixed={k: {"value": v, "unit": UNITS[k]} for k, v in fixed.items()},
+        code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
+              "jaxlib": code["jaxlib"]},
     )
+    ident_sha = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
     chunk_dir = None
     if out is not None:
-        chunk_dir = _open_store(out, identity, n_chunks, total)
+        chunk_dir = _open_store(out, identity, n_chunks, total, code, force)
 
     # flat combination table, then one compiled program for all chunks
     mesh_idx = np.indices(shape).reshape(len(shape), -1)
@@ -349,20 +405,20 @@ def sweep(
         mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
-    results = {k: np.empty(total, dtype=bool if k == "diverged" else float) for k in METRIC_UNITS}
-    bar = _Progress(total, progress)
+    results = {k: np.empty(total, dtype=bool if k in BOOL_METRICS else float) for k in METRIC_UNITS}
+    bar = Progress(total, progress, "sweep", "combinations")
     t0 = time.perf_counter()
     computed = 0
     for c in range(n_chunks):
         lo, hi = c * chunk, min(total, (c + 1) * chunk)
         path = None if chunk_dir is None else os.path.join(chunk_dir, f"{c:06d}.npz")
         if path is not None and os.path.exists(path):
-            with np.load(path) as z:
-                for k in METRIC_UNITS:
-                    results[k][lo:hi] = z[k]
+            stored = _read_chunk(path, ident_sha, hi - lo)
+            for k in METRIC_UNITS:
+                results[k][lo:hi] = stored[k]
             bar.update(hi, skipped=True)
             continue
-        idx = np.arange(lo, lo + chunk).clip(max=total - 1)  # pad with the last combination
+        idx = np.arange(lo, lo + batch).clip(max=total - 1)  # pad with the last combination
         cols = {k: jnp.asarray(v[idx], dtype=dtype) for k, v in columns_all.items()}
         if sharding is not None:
             cols = {k: jax.device_put(v, sharding) for k, v in cols.items()}
@@ -370,9 +426,10 @@ def sweep(
         for k in METRIC_UNITS:
             results[k][lo:hi] = np.asarray(m[k])[: hi - lo]
         if path is not None:
-            _atomic_savez(path, **{k: results[k][lo:hi] for k in METRIC_UNITS})
+            write_npz(path, identity_sha256=np.array(ident_sha), **{k: results[k][lo:hi] for k in METRIC_UNITS})
         computed += hi - lo
         bar.update(hi)
+    bar.close()
     wall = time.perf_counter() - t0
 
     metrics = {k: v.reshape(shape) for k, v in results.items()}
@@ -380,12 +437,31 @@ def sweep(
     units = {**{k: UNITS[k] for k in axes}, **METRIC_UNITS}
     info = dict(
         identity, n_combinations=total, n_chunks=n_chunks, devices=[str(d) for d in devices],
-        dt_bound=bound, wall_s=wall, computed=computed, jax=jax.__version__,
+        dt_bound=bound, wall_s=wall, computed=computed, jax=jax.__version__, commit=code["commit"],
     )
     res = SweepResult(dict(axes), metrics, cf, units, info)
     if out is not None:
         res.save(os.path.join(out, "result.npz"))
     return res
+
+
+def _read_chunk(path: str, ident_sha: str, n: int) -> dict:
+    """A stored chunk, checked: written by this sweep, every metric, the right length."""
+    why = None
+    try:
+        with np.load(path) as z:
+            if "identity_sha256" not in z.files or str(z["identity_sha256"]) != ident_sha:
+                why = "it was written by another sweep"
+            else:
+                out = {k: np.asarray(z[k]) for k in METRIC_UNITS if k in z.files}
+                if len(out) != len(METRIC_UNITS) or any(v.shape != (n,) for v in out.values()):
+                    why = f"it does not hold the {n} results of every metric"
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        why = f"it cannot be read ({type(e).__name__}: {e})"
+    if why:
+        raise ValueError(f"chunk file {path} is damaged or foreign: {why}. Delete it (it is recomputed), "
+                         "or rerun with force=True (--force) to recompute the sweep.")
+    return out
 
 
 _COMPILED: dict = {}
@@ -423,21 +499,34 @@ def _closed_form_grid(params: Params, axes: dict, shape: tuple) -> dict:
     return {k: np.broadcast_to(np.asarray(v), shape).copy() for k, v in out.items()}
 
 
-def _open_store(out: str, identity: dict, n_chunks: int, total: int) -> str:
+def _open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, force: bool) -> str:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"out={out!r} is a file, not a folder.")
     os.makedirs(out, exist_ok=True)
     manifest = os.path.join(out, "manifest.json")
+    chunk_dir = os.path.join(out, "chunks")
+    if force:
+        for name in (os.listdir(chunk_dir) if os.path.isdir(chunk_dir) else []):
+            if name.endswith(".npz"):
+                os.unlink(os.path.join(chunk_dir, name))
+        for name in ("manifest.json", "result.npz"):
+            if os.path.exists(os.path.join(out, name)):
+                os.unlink(os.path.join(out, name))
     if os.path.exists(manifest):
-        with open(manifest) as f:
-            try:
+        try:
+            with open(manifest, encoding="utf-8") as f:
                 old = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{manifest} is not valid JSON ({e}); not a cfc_jax sweep folder?") from None
-        old_id = old.get("identity", {})
+            old_id = old["identity"]
+            if not isinstance(old_id, dict):
+                raise TypeError("identity is not a table")
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{manifest} is damaged or not a cfc_jax sweep manifest ({type(e).__name__}: {e}); "
+                             "use another folder, or force=True (--force) to start over.") from None
         if old_id != identity:
             keys = sorted(k for k in set(old_id) | set(identity) if old_id.get(k) != identity.get(k))
             detail = []
             for k in keys:
-                if k in ("grid", "fixed"):
+                if k in ("grid", "fixed", "code"):
                     a, b = old_id.get(k, {}), identity.get(k, {})
                     names = sorted(n for n in set(a) | set(b) if a.get(n) != b.get(n))
                     detail.append(f"{k} ({', '.join(names)})")
@@ -445,15 +534,12 @@ def _open_store(out: str, identity: dict, n_chunks: int, total: int) -> str:
                     detail.append(f"{k} ({old_id.get(k)!r} there, {identity.get(k)!r} now)")
             raise ValueError(
                 f"{out} holds a different sweep: it differs in {'; '.join(detail)}. "
-                "Use another folder, or delete this one to start over."
+                "Use another folder, or force=True (--force) to start over."
             )
     else:
-        _atomic_write_text(
-            manifest,
-            json.dumps({"identity": identity, "n_chunks": n_chunks, "n_combinations": total,
-                        "metrics": METRIC_UNITS, "closed_form": CLOSED_FORM_UNITS}, indent=1),
-        )
-    chunk_dir = os.path.join(out, "chunks")
+        write_json(manifest, {"identity": identity, "n_chunks": n_chunks, "n_combinations": total,
+                              "metrics": METRIC_UNITS, "closed_form": CLOSED_FORM_UNITS,
+                              "provenance": code}, indent=1)
     os.makedirs(chunk_dir, exist_ok=True)
     return chunk_dir
 

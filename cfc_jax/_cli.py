@@ -173,6 +173,12 @@ def _x64(args):
 
     if not getattr(args, "float32", False):
         jax.config.update("jax_enable_x64", True)
+    # Reruns of a command compile the same programs: keep them in JAX's persistent
+    # cache (CFC_JAX_CACHE_DIR; empty to switch it off).
+    cache = os.environ.get("CFC_JAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "cfc_jax", "xla"))
+    if cache and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _window_mean(r, t0, t1):

@@ -9,7 +9,7 @@ r"""The combined force controller: eqs (22)-(30).
 
 The normal part of ``F_C`` carries the measured reaction ``F_en`` as a feed forward,
 the twin of the friction compensation ``F_et`` in the tangential part. Eq (31)
-(``A (E theta'' - beta) = [0; U_F]``) holds only with it (MODEL_NOTES section 1);
+(``A (E theta'' - beta) = [0; U_F]``) holds only with it (docs/model_notes.md section 1);
 without it the reaction acts as an extra spring and the flat-surface force settles
 at ``k_FP / (1 + k_FP) F_end`` for ``k_k = 0``.
 

@@ -36,7 +36,7 @@ def trig_isolated(q1, q2, token) -> Trig:
     """``trig`` evaluated behind a conditional on the unbatched runtime scalar ``token``.
 
     XLA's CPU fusion recomputes a shared ``sin``/``cos`` inside every fusion that reads it:
-    the full model's RK4 step held 60 sines where 8 suffice (PERF_NOTES). Fusion does not
+    the full model's RK4 step held 60 sines where 8 suffice (docs/perf_notes.md). Fusion does not
     cross a conditional, so the four transcendentals are computed once per evaluation.
     Under ``vmap`` over ``token`` the conditional becomes a select (correct, no gain).
     """
@@ -124,7 +124,7 @@ def inverse_kinematics(p: Params, x, y):
     """Elbow configuration ``q = (q1, q2)`` [rad] reaching ``(x, y)`` with ``q1 > q2``.
 
     For Table 1's start ``(0.22, 0)`` with ``l1 = l2 = 0.22`` this is
-    ``(pi/3, -pi/3)`` (MODEL_NOTES section 2).
+    ``(pi/3, -pi/3)`` (docs/model_notes.md section 2).
     """
     r2 = x * x + y * y
     r = jnp.sqrt(r2)

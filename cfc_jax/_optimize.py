@@ -195,7 +195,7 @@ def _n_scenarios(scenarios) -> int:
     return int(np.shape(next(iter(scenarios.values())))[0])
 
 
-def _check_scenarios(params: Params, scenarios) -> dict:
+def _check_scenarios(params: Params, scenarios, gains=()) -> dict:
     if scenarios is None:
         return {}
     if not isinstance(scenarios, dict):
@@ -203,6 +203,8 @@ def _check_scenarios(params: Params, scenarios) -> dict:
     _check_names(scenarios.keys(), "scenarios")
     out, sizes = {}, set()
     for k, v in scenarios.items():
+        if k in gains:
+            raise ValueError(f"scenarios[{k!r}]: {k} is one of the gains being optimized; it cannot also vary by scenario.")
         try:
             a = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
@@ -248,7 +250,7 @@ def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, ag
 def _load_checkpoint(path, ident, treedef, n_leaves):
     why = None
     try:
-        with np.load(path) as z:
+        with open(path, "rb") as fh, np.load(fh) as z:
             if str(z["identity_sha256"]) != ident:
                 why = "it belongs to another optimization (other parameters, gains, cost, settings or code)"
             else:
@@ -331,7 +333,7 @@ def optimize_gains(
     if not (0 < float(cvar_alpha) <= 1):
         raise ValueError(f"cvar_alpha must be in (0, 1], got {cvar_alpha!r}.")
     check_unbatched(params, "optimize_gains")
-    scenarios = _check_scenarios(params, scenarios)
+    scenarios = _check_scenarios(params, scenarios, gains)
     g0 = np.array([float(getattr(params, g)) for g in gains])
     if np.any(g0 <= 0):
         raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
@@ -395,22 +397,31 @@ def optimize_gains(
     lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
 
     @jax.jit
-    def step(x, state, exclude, first):
-        (_, aux), g = vg(x, exclude)
-        healthy, _, div = aux
-        # at the start, the scenarios that diverge there are set aside for good
-        exclude = jnp.where(first, exclude | div, exclude)
-        val = jnp.where(jnp.any(div & ~exclude), jnp.inf, healthy)
+    def step(x, state, exclude):
+        (val, aux), g = vg(x, exclude)
         # extra arguments feed a line search (L-BFGS); other transformations ignore them.
         # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
         with jax.numpy_dtype_promotion("standard"):
             updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=lambda y: loss(y, exclude)[0])
         x_new = jnp.clip(optax.apply_updates(x, updates), lo_j, hi_j)
-        return x_new, state, g, aux, exclude
+        return x_new, state, g, aux
 
     x = jnp.clip(jnp.log(jnp.asarray(g0)), lo_j, hi_j)
     state = opt.init(x)
     exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
+    # Before any optimizer work: the scenarios that diverge at the start are set aside
+    # for good (forward runs only, one compiled program).
+    div0 = np.asarray(jax.jit(lambda y, e: loss(y, e)[1][2])(x, exclude))
+    if div0.all() or (exclude | div0).all():
+        raise ValueError(
+            f"every scenario diverges (or is beyond the stability bound) at the start gains "
+            f"{dict(zip(gains, g0.tolist()))} with dt={dt:g} s: nothing to optimize. Start from stabilizing gains "
+            "or give a smaller dt."
+        )
+    if div0.any():
+        warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(div0 & ~np.asarray(exclude)).tolist()} set aside: "
+                      "they diverge at the start gains.", RuntimeWarning, stacklevel=2)
+    exclude = exclude | jnp.asarray(div0)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,
                       int(steps), str(treedef))
@@ -428,12 +439,7 @@ def optimize_gains(
     t0 = time.perf_counter()
     for k in range(done, int(steps)):
         x_prev = x
-        x, state, g, aux, exclude = step(x, state, exclude, jnp.asarray(k == 0))
-        if k == 0 and bool(np.all(np.asarray(exclude))):
-            raise ValueError(
-                f"every scenario diverges at the start gains {dict(zip(gains, g0.tolist()))} (dt={dt:g} s): "
-                "nothing to optimize. Start from stabilizing gains or give a smaller dt."
-            )
+        x, state, g, aux = step(x, state, exclude)
         val = float(aux[0])
         gd_prev = np.exp(np.asarray(x_prev))
         gd_new = np.exp(np.asarray(x))
@@ -459,7 +465,7 @@ def optimize_gains(
             callback(k, val, dict(zip(gains, gd_new.tolist())))
     bar.close()
     # the final point, through the same compiled step (its update is discarded)
-    _, _, g, (val, sc_losses, div), _ = step(x, state, exclude, jnp.asarray(False))
+    _, _, g, (val, sc_losses, div) = step(x, state, exclude)
     wall = time.perf_counter() - t0
     final = dict(zip(gains, np.exp(np.asarray(x)).tolist()))
     return OptimizeResult(

@@ -5,7 +5,7 @@ gain can be changed, swept with ``vmap`` or differentiated without recompiling.
 The only static (shape- and code-deciding) field is ``profile``, the kind of
 surface defect.
 
-Sign conventions (MODEL_NOTES section 1, written down once here):
+Sign conventions (docs/model_notes.md section 1, written down once here):
 
 - Axes are those of eq (72): ``c_tau = x`` along the path, ``c_n = y`` normal to
   the nominal surface ``c_n_nom = 0``; joint angles are absolute.

@@ -1,4 +1,4 @@
-r"""Step-size limits from the closed loop's linearization (MODEL_NOTES section 5).
+r"""Step-size limits from the closed loop's linearization (docs/model_notes.md section 5).
 
 The modes of the closed loop, for a given set of gains:
 

@@ -206,7 +206,7 @@ class SweepResult:
     @staticmethod
     def load(path: str) -> SweepResult:
         try:
-            with np.load(path) as z:
+            with open(path, "rb") as fh, np.load(fh) as z:
                 meta = json.loads(str(z["meta"]))
                 coords = {k: z[f"coord:{k}"] for k in meta["order"]}
                 metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric:")}
@@ -449,7 +449,7 @@ def _read_chunk(path: str, ident_sha: str, n: int) -> dict:
     """A stored chunk, checked: written by this sweep, every metric, the right length."""
     why = None
     try:
-        with np.load(path) as z:
+        with open(path, "rb") as fh, np.load(fh) as z:
             if "identity_sha256" not in z.files or str(z["identity_sha256"]) != ident_sha:
                 why = "it was written by another sweep"
             else:

@@ -46,7 +46,7 @@ def test_full_matches_reduced_on_the_flat_part(runs):
 
 
 def test_start_configuration(paper):
-    # MODEL_NOTES 2: the start (0.22, 0) is reached by q = (pi/3, -pi/3).
+    # docs/model_notes.md section 2: the start (0.22, 0) is reached by q = (pi/3, -pi/3).
     x0 = _closed_loop.initial_state(paper, "full")
     np.testing.assert_allclose([x0.q1, x0.q2], [np.pi / 3, -np.pi / 3], atol=1e-5)
 

@@ -79,9 +79,10 @@ def test_diverging_scenario_is_excluded_not_averaged():
     # the full model at dt = 1e-4 diverges for a force filter at 1e5 rad/s (stability bound 1.4e-5 s)
     p = cfc_jax.paper_params(profile="uniform", h=-0.003, k_k=3000.0, k_c=300.0, eps_contact=1e-5)
     scenarios = dict(w_f=np.array([2000.0, 1e5]))
-    res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), gains=("k_k", "k_c"), model="full",
-                                 scenarios=scenarios, t_final=0.05, dt=1e-4, steps=2, progress=False,
-                                 optimizer=cfc_jax.adam_optimizer(2))
+    with pytest.warns(RuntimeWarning, match=r"scenario\(s\) \[1\] set aside"):
+        res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), gains=("k_k", "k_c"), model="full",
+                                     scenarios=scenarios, t_final=0.05, dt=1e-4, steps=2, progress=False,
+                                     optimizer=cfc_jax.adam_optimizer(2))
     assert res.diverged.tolist() == [False, True]
     assert np.isfinite(res.loss) and np.isfinite(res.grad_norm)
     assert res.loss == pytest.approx(res.scenario_losses[0])

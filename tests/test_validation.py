@@ -70,7 +70,10 @@ def test_simulate_refuses_unstable_step():
         assert b == pytest.approx(2.785 / abs(lam.real), rel=1e-3)  # RK4's real-axis limit
         with pytest.raises(ValueError, match=label):
             cfc_jax.simulate(q, "reduced", t_final=0.01, dt=1.5 * b)
-        assert float(cfc_jax.simulate(q, "reduced", t_final=0.01).t[1]) < b  # the default dt obeys it
+        # the default dt is refused where it is beyond the bound; dt="auto" obeys it
+        with pytest.raises(ValueError, match="stability bound"):
+            cfc_jax.simulate(q, "reduced", t_final=0.01)
+        assert float(cfc_jax.simulate(q, "reduced", t_final=0.01, dt="auto").t[1]) < b
 
 
 def test_bad_call_arguments():

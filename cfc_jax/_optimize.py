@@ -418,9 +418,10 @@ def optimize_gains(
             f"{dict(zip(gains, g0.tolist()))} with dt={dt:g} s: nothing to optimize. Start from stabilizing gains "
             "or give a smaller dt."
         )
-    if div0.any():
-        warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(div0 & ~np.asarray(exclude)).tolist()} set aside: "
-                      "they diverge at the start gains.", RuntimeWarning, stacklevel=2)
+    newly = div0 & ~np.asarray(exclude)
+    if newly.any():
+        warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(newly).tolist()} set aside: they diverge at the "
+                      "start gains.", RuntimeWarning, stacklevel=2)
     exclude = exclude | jnp.asarray(div0)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,

@@ -221,6 +221,15 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
     return dt
 
 
+@jax.jit
+def _path_and_surface(p: Params, ts):
+    from ._environment import surface
+    from ._trajectory import desired_tangential
+
+    x = desired_tangential(p, ts)[0]
+    return x, surface(p, x)
+
+
 def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
     """Refuse a desired path the two-link arm cannot follow (concrete parameters only).
 
@@ -229,12 +238,9 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
     singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
     by ``|sin(q2 - q1)| >= min_sin``.
     """
-    from ._environment import surface
-    from ._trajectory import desired_tangential
-
     ts = np.linspace(0.0, t_final, 257)
-    x = np.asarray(desired_tangential(p, jnp.asarray(ts))[0], dtype=float)
-    deep = float(np.min(np.asarray(surface(p, jnp.asarray(x))))) + min(0.0, float(p.F_end) / float(p.k_e))
+    x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
+    deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
     l1, l2 = float(p.l1), float(p.l2)
     for y in (0.0, deep):
         r = np.hypot(x, y)

@@ -21,12 +21,23 @@ divergence at run time.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import _manipulator as man
 from ._integrators import amplification
 from ._params import Params
 from ._trajectory import desired_tangential
+
+
+@jax.jit
+def _path_mass(p: Params, ts):
+    # one compiled program (not a dozen eagerly dispatched ops, each compiled on first use)
+    x_path = desired_tangential(p, ts)[0]
+    y = jnp.full_like(x_path, p.F_end / p.k_e)
+    q1, q2 = man.inverse_kinematics(p, x_path, y)
+    return man.normal_effective_mass(p, man.trig(q1, q2))
 
 
 def _np(x):
@@ -46,11 +57,7 @@ def modes(p: Params, model: str, t_final: float = 10.0) -> list[tuple[complex, s
         out.append((complex(-k_k / k_c), "normal, off contact (eq 53)"))
         return out
     w, z = _np(p.w_f), _np(p.zeta_f)
-    ts = np.linspace(0.0, t_final, 33)
-    x_path = np.asarray(desired_tangential(p, ts)[0])
-    y = np.full_like(x_path, float(_np(p.F_end) / k_e))
-    q1, q2 = man.inverse_kinematics(p, x_path, y)
-    m_n = np.asarray(man.normal_effective_mass(p, man.trig(np.asarray(q1), np.asarray(q2))))
+    m_n = np.asarray(_path_mass(p, jnp.linspace(0.0, t_final, 33)))
     for m in (float(m_n.min()), float(m_n.max())):
         quartic = [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c, (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
         for r in np.roots(quartic):

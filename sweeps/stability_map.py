@@ -40,7 +40,8 @@ def main(argv=None):
     p = cfc_jax.paper_params(k_e=args.k_e)
     grid = dict(k_k=np.geomspace(*args.kk_range, args.n), k_c=np.geomspace(*args.kc_range, args.n),
                 k_FV=np.asarray(args.k_FV, dtype=float))
-    res = cfc_jax.sweep(p, grid, model="full", t_final=args.t_final, dt=args.dt,
+    # the map's point is to show where a fixed step diverges: flag, do not refuse
+    res = cfc_jax.sweep(p, grid, model="full", t_final=args.t_final, dt=args.dt, check_stability=False,
                         out=os.path.join(args.out, "sweep"), progress=None if not args.quiet else False)
     shape = res.shape
     re_max = np.empty(shape)

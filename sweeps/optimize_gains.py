@@ -30,7 +30,7 @@ def main(argv=None):
     ap.add_argument("--dt", type=float, default=None, help="step [s] (default 1e-3 reduced, 1e-4 full)")
     ap.add_argument("--start", type=float, nargs=2, default=(5000.0, 100.0), help="initial k_k [N/m], k_c [kg/s]")
     ap.add_argument("--aggregate", choices=("mean", "worst", "cvar"), default="cvar", help="robust case aggregate")
-    ap.add_argument("--n-pareto", type=int, default=8, help="weight ratios on the Pareto front")
+    ap.add_argument("--n-pareto", type=int, default=8, help="weight ratios on the Pareto front (0: no front)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     t0 = setup(args)
@@ -81,12 +81,15 @@ def main(argv=None):
     #    it settle fast; the steady state does not depend on k_c)
     ratios = np.geomspace(1e5, 1e8, args.n_pareto)
     t3 = time.perf_counter()
-    front = cfc_jax.pareto_front(cfc_jax.paper_params(k_k=3000.0, k_c=50.0, profile="uniform"), ratios, gains=("k_k",),
-                                 model=args.model, t_start=1.5, t_final=2.5, dt=dt, save_every=save_every,
-                                 steps=args.steps)
-    summary["pareto"] = dict(ratios=ratios.tolist(), k_k=front.gains["k_k"].tolist(),
-                             k_k_closed_form=(ratios * float(paper.k_FP) / float(paper.k_e)).tolist(),
-                             F_err_rms=front.F_err.tolist(), xi_rms=front.xi.tolist(), wall_s=time.perf_counter() - t3)
+    front = None
+    if args.n_pareto > 0:
+        front = cfc_jax.pareto_front(cfc_jax.paper_params(k_k=3000.0, k_c=50.0, profile="uniform"), ratios,
+                                     gains=("k_k",), model=args.model, t_start=1.5, t_final=2.5, dt=dt,
+                                     save_every=save_every, steps=args.steps)
+        summary["pareto"] = dict(ratios=ratios.tolist(), k_k=front.gains["k_k"].tolist(),
+                                 k_k_closed_form=(ratios * float(paper.k_FP) / float(paper.k_e)).tolist(),
+                                 F_err_rms=front.F_err.tolist(), xi_rms=front.xi.tolist(),
+                                 wall_s=time.perf_counter() - t3)
 
     # figures
     fig, axs = plt.subplots(1, 3, figsize=(15, 4), constrained_layout=True)
@@ -106,9 +109,10 @@ def main(argv=None):
     h, ke = float(paper.h), float(paper.k_e)
     xs = np.linspace(h, 0.0, 100)
     axs[2].plot(np.abs(xs), np.abs(ke * (h - xs)), "k-", lw=1, label="Fig 7 trade-off $k_e(h - \\xi)$")
-    axs[2].plot(front.xi, front.F_err, "o", label="optimized, one per $w_\\xi/w_F$")
-    for x_, f_, r_ in zip(front.xi, front.F_err, ratios):
-        axs[2].annotate(f"{r_:.0e}", (x_, f_), fontsize=7)
+    if front is not None:
+        axs[2].plot(front.xi, front.F_err, "o", label="optimized, one per $w_\\xi/w_F$")
+        for x_, f_, r_ in zip(front.xi, front.F_err, ratios):
+            axs[2].annotate(f"{r_:.0e}", (x_, f_), fontsize=7)
     axs[2].set_xlabel(r"$|\xi|$ RMS [m]")
     axs[2].set_ylabel(r"$|\tilde F_{en}|$ RMS [N]")
     axs[2].set_title("Pareto front (steady state in the cavity)")
@@ -150,9 +154,10 @@ def main(argv=None):
           f"|grad| {pc['grad_norm']:.2g}, {pc['wall_s']:.1f} s")
     print(f"  robust ({args.aggregate} of 9 scenarios): k_k = {rc['gains']['k_k']:.5g}, k_c = {rc['gains']['k_c']:.5g}, "
           f"loss {rc['loss']:.5g}, diverged {sum(rc['diverged'])}, {rc['wall_s']:.1f} s")
-    print(f"  Pareto front ({len(ratios)} ratios at once): k_k from {front.gains['k_k'][0]:.4g} to "
-          f"{front.gains['k_k'][-1]:.4g} (closed form {summary['pareto']['k_k_closed_form'][0]:.4g} to "
-          f"{summary['pareto']['k_k_closed_form'][-1]:.4g}), {summary['pareto']['wall_s']:.1f} s")
+    if front is not None:
+        print(f"  Pareto front ({len(ratios)} ratios at once): k_k from {front.gains['k_k'][0]:.4g} to "
+              f"{front.gains['k_k'][-1]:.4g} (closed form {summary['pareto']['k_k_closed_form'][0]:.4g} to "
+              f"{summary['pareto']['k_k_closed_form'][-1]:.4g}), {summary['pareto']['wall_s']:.1f} s")
     print(f"  wrote {p_opt}, {p_resp} and optimize.json to {args.out}; total {summary['wall_s']:.1f} s")
     return 0
 

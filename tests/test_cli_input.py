@@ -200,6 +200,7 @@ SWEEP = ["sweep", "--grid", "k_k=0:5000:16", "--grid", "k_e=500:4000:16", "--set
          "--set", "dt=0.0002", "--set", "base='case_study'", "--chunk-size", "16", "--quiet"]
 
 
+@pytest.mark.slow
 def test_sweep_killed_and_rerun_equals_uninterrupted(run, tmp_path):
     import numpy as np
 
@@ -232,6 +233,7 @@ OPTIMIZE = ["optimize", "--set", "base='case_study'", "--set", "profile='uniform
             "--set", "optimize.w_xi=1e6", "--set", "optimize.steps=8", "--quiet"]
 
 
+@pytest.mark.slow
 def test_optimize_killed_and_rerun_equals_uninterrupted(run, tmp_path):
     import numpy as np
 

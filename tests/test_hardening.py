@@ -31,8 +31,13 @@ def test_gradient_through_a_diverged_run_is_finite_for_signals_that_read_the_gai
 
     r = cfc_jax.simulate(p, t_final=0.5, dt=1e-3, check_stability=False)
     assert bool(r.diverged) and np.isnan(np.asarray(r.U_F)[-1])
-    g = jax.grad(cost)(jnp.array([1e6, 10.0]))
+    # a batch with a diverging member (k_c = 10) and a healthy one (k_c = 1e4): every
+    # gradient finite, and the healthy one's what it is alone
+    thetas = jnp.array([[1e6, 10.0], [1e6, 1e4]])
+    g = jax.vmap(jax.grad(cost))(thetas)
     assert np.all(np.isfinite(np.asarray(g)))
+    assert not bool(cfc_jax.simulate(p.replace(k_c=1e4), t_final=0.5, dt=1e-3).diverged)
+    np.testing.assert_allclose(g[1], jax.grad(cost)(thetas[1]), rtol=1e-10)
 
 
 def test_optimize_gains_with_a_diverging_scenario_and_a_control_effort_cost():
@@ -131,6 +136,7 @@ TWO_DEVICE_STORE = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sweep_store_from_two_devices_resumes_on_one_with_the_same_bits(tmp_path):
     store = tmp_path / "store"
     proc = subprocess.run([sys.executable, "-c", TWO_DEVICE_STORE, str(store)], capture_output=True, text=True,

@@ -25,6 +25,7 @@ def test_optimize_gains_recovers_closed_form_optimum(k_e, h, w_F, w_xi):
     assert not res.diverged.any()
 
 
+@pytest.mark.slow
 def test_pareto_front_recovers_closed_form_optima():
     k_e, h = 1000.0, -0.005
     ratios = np.array([2e5, 1e6, 5e6])
@@ -36,6 +37,7 @@ def test_pareto_front_recovers_closed_form_optima():
     assert np.all(np.diff(front.xi) < 0)  # more weight on xi, smaller xi
 
 
+@pytest.mark.slow
 def test_gradient_optimum_agrees_with_grid_search():
     # full-trajectory cost over the cavity passage, two gains, against a dense vmapped grid;
     # a user cost: tracking plus a penalty on the transient speed xi' (the paper's velocity
@@ -75,17 +77,9 @@ def test_robust_scenarios_and_divergence_reported():
     assert worst.gains["k_k"] == pytest.approx(mean.gains["k_k"], rel=0.05)
 
 
-def test_diverging_scenario_is_excluded_not_averaged():
-    # the full model at dt = 1e-4 diverges for a force filter at 1e5 rad/s (stability bound 1.4e-5 s)
-    p = cfc_jax.paper_params(profile="uniform", h=-0.003, k_k=3000.0, k_c=300.0, eps_contact=1e-5)
-    scenarios = dict(w_f=np.array([2000.0, 1e5]))
-    with pytest.warns(RuntimeWarning, match=r"scenario\(s\) \[1\] set aside"):
-        res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), gains=("k_k", "k_c"), model="full",
-                                     scenarios=scenarios, t_final=0.05, dt=1e-4, steps=2, progress=False,
-                                     optimizer=cfc_jax.adam_optimizer(2))
-    assert res.diverged.tolist() == [False, True]
-    assert np.isfinite(res.loss) and np.isfinite(res.grad_norm)
-    assert res.loss == pytest.approx(res.scenario_losses[0])
+# A scenario that diverges or is beyond its stability bound at the start is set aside, not
+# averaged in: tests/test_hardening.py (test_optimize_gains_with_a_diverging_scenario_...,
+# test_optimization_whose_every_scenario_diverges_at_the_start_is_refused).
 
 
 def test_forward_mode_gradient_equals_reverse():

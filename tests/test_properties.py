@@ -6,6 +6,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -92,6 +93,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
+@pytest.mark.slow
 def test_long_run_is_finite_with_flat_memory():
     # 10^6 steps of the reduced model against 10^4: same saved size, same peak memory
     rss = []
@@ -114,6 +116,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64():
     # the README's claim: float32 holds the steady forces to ~1e-4 and xi to ~0.3 % (full model)
     import json

@@ -36,6 +36,7 @@ def test_fig5_7_tiny(tmp_path):
     assert s["deviation"]["xi_ss"]["contact kept, settled"]["max_abs"] < 1e-5
 
 
+@pytest.mark.slow
 def test_case_studies_tiny(tmp_path):
     _run("fig10_12_case_studies.py", "--out", str(tmp_path), "--t-final", "5")
     s = json.loads((tmp_path / "case_studies.json").read_text())
@@ -50,6 +51,7 @@ def test_fig14_tiny(tmp_path):
     assert os.path.getsize(s["png"]) > 10000 and not s["diverged"]
 
 
+@pytest.mark.slow
 def test_stability_map_tiny(tmp_path):
     _run("stability_map.py", "--out", str(tmp_path), "--n", "2", "--k-FV", "0.01", "--t-final", "0.3",
          "--kc-range", "1", "1000", "--quiet")
@@ -59,8 +61,10 @@ def test_stability_map_tiny(tmp_path):
     assert row["diverged"] >= 1 and row["linear_unstable"] >= 1  # k_c = 1 with k_k = 1e6 is unstable
 
 
+@pytest.mark.slow
 def test_optimize_gains_tiny(tmp_path):
-    out = _run("optimize_gains.py", "--out", str(tmp_path), "--steps", "2", "--t-final", "4.5", "--n-pareto", "2",
+    # the front itself (pareto_front) is tested in test_optimize.py; here the script's paths
+    out = _run("optimize_gains.py", "--out", str(tmp_path), "--steps", "2", "--t-final", "4.5", "--n-pareto", "0",
                "--quiet")
     assert "paper case: k_k =" in out
     s = json.loads((tmp_path / "optimize.json").read_text())

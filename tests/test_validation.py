@@ -105,10 +105,4 @@ def test_diverging_sample_in_a_batch_is_flagged_and_isolated():
     for i in (0, 1, 3):  # neighbours unaffected
         single = cfc_jax.simulate(p.replace(w_f=w_f[i]), "full", t_final=0.3, dt=1e-4, save_every=10)
         np.testing.assert_allclose(batch.F_en[i], single.F_en, rtol=1e-12, atol=1e-12)
-    # and a gradient through the whole batch stays finite for the healthy samples
-    def loss(k):
-        r = run(k)
-        return jnp.where(r.diverged, 0.0, jnp.nan_to_num(jnp.mean(r.F_err**2)))
-
-    g = jax.vmap(jax.grad(loss))(w_f)
-    assert np.isfinite(np.asarray(g)).all()
+    # gradients through such a batch: tests/test_hardening.py (reduced model, same mechanism)

@@ -41,10 +41,10 @@ def test_no_recompile_for_new_values():
     assert np.isfinite(float(r.xi[-1]))
 
 
-def _fd_check(model, p, t_final, dt):
+def _fd_check(model, p, t_final, dt, save_every=5):
     def loss(theta):
         q = p.replace(k_k=theta[0], k_c=theta[1])
-        return _cost(cfc_jax.simulate(q, model, t_final=t_final, dt=dt, save_every=5))
+        return _cost(cfc_jax.simulate(q, model, t_final=t_final, dt=dt, save_every=save_every))
 
     theta = jnp.array([float(p.k_k), float(p.k_c)])
     g = jax.grad(loss)(theta)
@@ -62,9 +62,13 @@ def test_grad_matches_finite_differences_reduced():
     assert np.all(np.abs(g) > 0)
 
 
+@pytest.mark.slow
 def test_grad_matches_finite_differences_full():
-    p = cfc_jax.paper_params(profile="uniform", h=-0.003, k_k=3000.0, k_c=300.0, eps_contact=1e-5, eps_friction=1e-3)
-    _fd_check("full", p, 0.15, 1e-4)
+    # the horizon, profile and save interval of the contact-loss test below, so that both
+    # differentiate one compiled program: a 3 mm step crossed at t ~ 0.3 s, contact kept
+    p = cfc_jax.paper_params(h=-0.003, x_defect=0.235, t_c1=0.0, t_c2=5.0, k_k=3000.0, k_c=300.0, eps_contact=1e-5,
+                             eps_friction=1e-3)
+    _fd_check("full", p, 0.6, 1e-4, save_every=10)
 
 
 @pytest.mark.parametrize("model", ["reduced", "full"])
@@ -76,13 +80,14 @@ def test_grad_finite_with_exact_model_across_contact_loss(model):
 
     def loss(theta):
         q = p.replace(k_k=theta[0], k_c=theta[1])
-        return _cost(cfc_jax.simulate(q, model, t_final=0.6, save_every=10))
+        return _cost(cfc_jax.simulate(q, model, t_final=0.6, dt=cfc_jax.DEFAULT_DT[model], save_every=10))
 
     g = jax.grad(loss)(jnp.array([500.0, 100.0]))
     assert np.all(np.isfinite(g)) and np.any(g != 0)
 
 
-@pytest.mark.parametrize("profile", ["step", "cavity", "ramp", "sine"])
+# "step" is differentiated by the contact-loss test above (same smooth edge as "cavity")
+@pytest.mark.parametrize("profile", ["cavity", "ramp", "sine"])
 def test_profiles_differentiable_in_their_parameters(profile):
     # the tool crosses the defect start at t ~ 0.3 s (t_c1 = 0)
     p = cfc_jax.case_study_params(profile=profile, h=-0.004, x_defect=0.235, L_defect=0.01, w_edge=2e-3,

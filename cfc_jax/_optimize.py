@@ -71,9 +71,7 @@ class TrackingCost:
 
     def __call__(self, r: Rollout):
         m = self.window_mask(r.t)
-        val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2
-        if not (isinstance(self.w_u, (int, float)) and self.w_u == 0):
-            val = val + self.w_u * r.U_F**2
+        val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2 + self.w_u * r.U_F**2
         m = m & jnp.isfinite(val)
         total = jnp.sum(jnp.where(m, val, 0.0))
         return total / jnp.maximum(jnp.sum(m.astype(val.dtype)), 1.0)
@@ -81,6 +79,20 @@ class TrackingCost:
     def __repr__(self):
         return (f"tracking_cost(w_F={self.w_F!r}, w_xi={self.w_xi!r}, w_u={self.w_u!r}, t_start={self.t_start!r}, "
                 f"t_end={self.t_end!r})")
+
+
+def _tc_flatten(c: TrackingCost):
+    # weights and window are leaves: a new weight reuses the compiled optimization
+    return (c.w_F, c.w_xi, c.w_u, c.t_start, c.t_end), None
+
+
+def _tc_unflatten(_, children) -> TrackingCost:
+    c = object.__new__(TrackingCost)
+    c.w_F, c.w_xi, c.w_u, c.t_start, c.t_end = children
+    return c
+
+
+jax.tree_util.register_pytree_node(TrackingCost, _tc_flatten, _tc_unflatten)
 
 
 def tracking_cost(w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None) -> TrackingCost:
@@ -160,23 +172,28 @@ def _check_names(names, what):
             raise ValueError(f"{what} names an unknown field {g!r}." + suggest(g, ARRAY_FIELDS))
 
 
-def make_loss(params: Params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha):
-    """``loss(log_gains, exclude) -> (objective, (aggregate, scenario_losses, diverged))``,
-    pure and differentiable. ``objective`` is the aggregate over the healthy scenarios,
-    or ``inf`` while a scenario not in ``exclude`` ``(S,)`` diverges."""
-    scen = {k: jnp.asarray(v) for k, v in (scenarios or {}).items()}
+def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None):
+    """``loss(log_gains, exclude, params, scenarios, cost) -> (objective, (aggregate,
+    scenario_losses, diverged))``, pure and differentiable. Parameters, scenario values and
+    (for a ``TrackingCost``) the cost's weights are arguments, so one compiled program
+    serves every call of the same structure. ``objective`` is the aggregate over the
+    healthy scenarios, or ``inf`` while a scenario not in ``exclude`` ``(S,)`` diverges.
+    A ``cost`` given here (any callable) is closed over instead of passed."""
+    fixed_cost = cost
 
-    def one(log_g, sc):
-        q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
-        r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False)
-        c = cost(r)
-        return jnp.where(r.diverged, 0.0, c), r.diverged
+    def loss(log_g, exclude, params, scen, cost):
+        cost = fixed_cost if fixed_cost is not None else cost
 
-    def loss(log_g, exclude):
+        def one(sc):
+            q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
+            r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False)
+            c = cost(r)
+            return jnp.where(r.diverged, 0.0, c), r.diverged
+
         if scen:
-            losses, div = jax.vmap(one, in_axes=(None, 0))(log_g, scen)
+            losses, div = jax.vmap(one)(scen)
         else:
-            l0, d0 = one(log_g, {})
+            l0, d0 = one({})
             losses, div = l0[None], d0[None]
         healthy = _aggregate(losses, ~div & ~exclude, aggregate, cvar_alpha)
         # The objective is +inf once a scenario that was healthy at the start diverges,
@@ -187,6 +204,50 @@ def make_loss(params: Params, cost, gains, model, scenarios, t_final, dt, save_e
         return objective, (healthy, losses, div)
 
     return loss
+
+
+_DEFAULT_OPT = None
+_PROGRAMS: dict = {}
+
+
+def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost):
+    """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
+    optimization rerun with other parameter values, scenario values or tracking weights
+    (or resumed from its checkpoint) compiles nothing."""
+    if key in _PROGRAMS:
+        return _PROGRAMS[key]
+    loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
+                     cost=None if isinstance(cost, TrackingCost) else cost)
+    if mode == "reverse":
+        vg = jax.value_and_grad(loss, has_aux=True)
+    else:
+        def vg(x, *args):
+            def f(y):
+                v, aux = loss(y, *args)
+                return v, (v, aux)
+
+            grad, (v, aux) = jax.jacfwd(f, has_aux=True)(x)
+            return (v, aux), grad
+
+    @jax.jit
+    def step(x, state, exclude, params, scen, cost, lo, hi):
+        (val, aux), g = vg(x, exclude, params, scen, cost)
+        # extra arguments feed a line search (L-BFGS); other transformations ignore them.
+        # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, state = opt.update(g, state, x, value=val, grad=g,
+                                        value_fn=lambda y: loss(y, exclude, params, scen, cost)[0])
+        x_new = jnp.clip(optax.apply_updates(x, updates), lo, hi)
+        return x_new, state, g, aux
+
+    @jax.jit
+    def probe(x, exclude, params, scen, cost):
+        return loss(x, exclude, params, scen, cost)[1][2]
+
+    if len(_PROGRAMS) >= 8:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = (loss, probe, step)
+    return _PROGRAMS[key]
 
 
 def _n_scenarios(scenarios) -> int:
@@ -374,44 +435,37 @@ def optimize_gains(
             check_workspace(q, t_final)
     lo = np.array([math.log(bounds[g][0]) if g in bounds else -np.inf for g in gains])
     hi = np.array([math.log(bounds[g][1]) if g in bounds else np.inf for g in gains])
-    loss = make_loss(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha)
+    global _DEFAULT_OPT
+    if optimizer is None:
+        if _DEFAULT_OPT is None:
+            _DEFAULT_OPT = default_optimizer()
+        optimizer = _DEFAULT_OPT  # one object, so that its compiled programs are reused
+    opt = optimizer
+    scen_j = {k: jnp.asarray(v) for k, v in scenarios.items()}
+    cost_arg = cost if isinstance(cost, TrackingCost) else None
+    cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
+    key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
+           tuple(scen_j), n_scen, str(jnp.result_type(float)))
     try:
-        out = jax.eval_shape(lambda x: loss(x, jnp.zeros((n_scen,), bool)), jnp.zeros(len(gains)))
+        loss, probe, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
+                                      cost)
+    except TypeError as e:  # an unhashable optimizer or cost: compile for this call only
+        raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
+    args = (params, scen_j, cost_arg)
+    try:
+        out = jax.eval_shape(lambda x: loss(x, jnp.zeros((n_scen,), bool), *args), jnp.zeros(len(gains)))
     except TypeError as e:
         raise ValueError(f"cost must map a Rollout to a scalar: {e}") from None
     if out[1][1].shape != (n_scen,):
         raise ValueError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
-    opt = optimizer or default_optimizer()
-
-    if mode == "reverse":
-        vg = jax.value_and_grad(loss, has_aux=True)
-    else:
-        def vg(x, exclude):
-            def f(y):
-                v, aux = loss(y, exclude)
-                return v, (v, aux)
-
-            grad, (v, aux) = jax.jacfwd(f, has_aux=True)(x)
-            return (v, aux), grad
-
     lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
-
-    @jax.jit
-    def step(x, state, exclude):
-        (val, aux), g = vg(x, exclude)
-        # extra arguments feed a line search (L-BFGS); other transformations ignore them.
-        # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
-        with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=lambda y: loss(y, exclude)[0])
-        x_new = jnp.clip(optax.apply_updates(x, updates), lo_j, hi_j)
-        return x_new, state, g, aux
 
     x = jnp.clip(jnp.log(jnp.asarray(g0)), lo_j, hi_j)
     state = opt.init(x)
     exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
     # Before any optimizer work: the scenarios that diverge at the start are set aside
     # for good (forward runs only, one compiled program).
-    div0 = np.asarray(jax.jit(lambda y, e: loss(y, e)[1][2])(x, exclude))
+    div0 = np.asarray(probe(x, exclude, *args))
     if div0.all() or (exclude | div0).all():
         raise ValueError(
             f"every scenario diverges (or is beyond the stability bound) at the start gains "
@@ -440,7 +494,7 @@ def optimize_gains(
     t0 = time.perf_counter()
     for k in range(done, int(steps)):
         x_prev = x
-        x, state, g, aux = step(x, state, exclude)
+        x, state, g, aux = step(x, state, exclude, *args, lo_j, hi_j)
         val = float(aux[0])
         gd_prev = np.exp(np.asarray(x_prev))
         gd_new = np.exp(np.asarray(x))
@@ -466,7 +520,7 @@ def optimize_gains(
             callback(k, val, dict(zip(gains, gd_new.tolist())))
     bar.close()
     # the final point, through the same compiled step (its update is discarded)
-    _, _, g, (val, sc_losses, div) = step(x, state, exclude)
+    _, _, g, (val, sc_losses, div) = step(x, state, exclude, *args, lo_j, hi_j)
     wall = time.perf_counter() - t0
     final = dict(zip(gains, np.exp(np.asarray(x)).tolist()))
     return OptimizeResult(

@@ -33,12 +33,12 @@ import numpy as np
 
 from ._closed_loop import MODELS
 from ._integrators import INTEGRATORS
+from ._optimize import AGGREGATES
 from ._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, suggest
 
 BASES = {"paper": paper_params, "case_study": case_study_params}
 # "both" runs the two models side by side (simulate only)
 MODEL_CHOICES = (*MODELS, "both")
-AGGREGATES = ("mean", "worst", "cvar")
 
 try:  # Python >= 3.11
     import tomllib

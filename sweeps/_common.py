@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -32,7 +31,7 @@ def setup(args):
 
 
 def write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=float)
-    os.replace(tmp, path)
+    """Atomically, as strict JSON (the package's one writer)."""
+    from cfc_jax._io import write_json as _write
+
+    _write(path, obj)

@@ -20,7 +20,10 @@ from _common import parser, setup, write_json
 
 def main(argv=None):
     ap = parser(__doc__.splitlines()[0], "python sweeps/optimize_gains.py --out results/optimize --steps 20")
-    ap.add_argument("--model", choices=("reduced", "full"), default="reduced")
+    from cfc_jax._closed_loop import MODELS
+    from cfc_jax._optimize import AGGREGATES
+
+    ap.add_argument("--model", choices=tuple(MODELS), default="reduced")
     ap.add_argument("--steps", type=int, default=15, help="L-BFGS iterations per optimization")
     ap.add_argument("--w-F", type=float, default=1.0, help="weight of F_err^2 [1/N^2]")
     ap.add_argument("--w-xi", type=float, default=2.4e7, help="weight of xi^2 [1/m^2]")
@@ -29,7 +32,7 @@ def main(argv=None):
     ap.add_argument("--t-final", type=float, default=10.0, help="horizon [s]")
     ap.add_argument("--dt", type=float, default=None, help="step [s] (default 1e-3 reduced, 1e-4 full)")
     ap.add_argument("--start", type=float, nargs=2, default=(5000.0, 100.0), help="initial k_k [N/m], k_c [kg/s]")
-    ap.add_argument("--aggregate", choices=("mean", "worst", "cvar"), default="cvar", help="robust case aggregate")
+    ap.add_argument("--aggregate", choices=AGGREGATES, default="cvar", help="robust case aggregate")
     ap.add_argument("--n-pareto", type=int, default=8, help="weight ratios on the Pareto front (0: no front)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)

@@ -1,4 +1,4 @@
-"""Gain optimization: known optima, grid search, robust scenarios, divergence."""
+"""Gain optimization: known optima, grid search, robust scenarios (divergence: test_hardening.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -63,7 +63,7 @@ def test_gradient_optimum_agrees_with_grid_search():
     assert res.loss <= J[i, j] * (1 + 1e-9)
 
 
-def test_robust_scenarios_and_divergence_reported():
+def test_robust_scenarios_mean_and_worst_case():
     p = cfc_jax.case_study_params(profile="uniform", k_k=800.0)
     scenarios = dict(h=np.array([-0.002, -0.005, -0.01, -0.005]), w_f=np.array([2000.0, 2000.0, 2000.0, 2000.0]))
     cost = cfc_jax.tracking_cost(1.0, 1e6, t_start=1.0)

@@ -56,14 +56,29 @@ def test_physical_invariants(d):
     assert (F[ok][~contact] == 0).all() and (F[ok][contact] < 0).all()
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(params_st)
-def test_deterministic_bit_for_bit(d):
-    p = _params(d)
-    a = cfc_jax.simulate(p, **RUN)
-    b = cfc_jax.simulate(p, **RUN)
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_array_equal(x, y)
+DETERMINISM = r"""
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, cfc_jax
+p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
+r = cfc_jax.simulate(p, t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
+np.savez(sys.argv[1], xi=np.asarray(r.xi), F_en=np.asarray(r.F_en), U_F=np.asarray(r.U_F))
+"""
+
+
+def test_deterministic_bit_for_bit_across_processes(tmp_path):
+    # what resuming relies on: another process (another compilation of the same program,
+    # other thread timings) gives the same bits, contact lost and regained included
+    path = tmp_path / "other.npz"
+    proc = subprocess.run([sys.executable, "-c", DETERMINISM, str(path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
+    r = cfc_jax.simulate(p, t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
+    c = np.asarray(r.in_contact)
+    assert c.any() and not c.all()
+    with np.load(path) as other:
+        for k in ("xi", "F_en", "U_F"):
+            np.testing.assert_array_equal(other[k], np.asarray(getattr(r, k)))
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -268,3 +268,19 @@ def test_optimize_killed_and_rerun_equals_uninterrupted(run, tmp_path):
     (out / "optimize_checkpoint.npz").write_bytes(b"")
     os.unlink(out / "summary.json")
     _refused(run(*OPTIMIZE, "--out", str(out)), "optimize_checkpoint.npz cannot be resumed")
+
+
+def test_reproduce_reports_a_failing_script_in_one_line(run, tmp_path, monkeypatch):
+    from cfc_jax import _cli
+
+    scripts = tmp_path / "scripts"
+    scripts.mkdir()
+    (scripts / "fig14_full_model.py").write_text("import sys\nprint('Traceback: deep inside', file=sys.stderr)\n"
+                                                 "sys.exit('fig14: the figure could not be drawn')\n")
+    monkeypatch.setattr(_cli, "_scripts_dir", lambda: str(scripts))
+    monkeypatch.setattr(_cli, "FIGURE_SCRIPTS", [("fig14_full_model.py", "fig14", "Fig 14")])
+    proc = run("reproduce", "--out", str(tmp_path / "figs"), "--quiet")
+    assert proc.returncode == 1
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "fig14_full_model.py failed with exit code 1" in lines[0]
+    assert "the figure could not be drawn" in lines[0]

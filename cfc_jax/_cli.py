@@ -30,12 +30,26 @@ class UsageError(Exception):
     pass
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (exit 2), like every other refusal."""
+
+    def error(self, message):
+        from ._params import suggest
+
+        hint = ""
+        if "invalid choice" in message and "'" in message:
+            bad = message.split("'")[1]
+            hint = suggest(bad, [c.strip(" '") for c in message.split("(choose from", 1)[-1].rstrip(")").split(",")])
+        sys.stderr.write(f"{self.prog}: error: {message}.{hint} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
 class ScriptFailed(Exception):
     pass
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="cfc-jax",
         description="Combined force control of a manipulator on a flexible surface with defects (JAX).",
         epilog="examples:\n  " + "\n  ".join(EXAMPLES.values()),
@@ -124,10 +138,13 @@ def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> 
         if old == scenario_toml and finished and not force:
             raise UsageError(f"{out} already holds these results (summary.json); use --force to compute and "
                              "overwrite them.")
-    elif os.path.isdir(out) and os.listdir(out) and not force:
-        raise UsageError(f"{out} exists and is not empty (no scenario.toml in it); use another --out or --force.")
+    elif os.path.isdir(out) and os.listdir(out):
+        # not a cfc_jax folder: never written into, --force or not (nothing of the user's is touched)
+        raise UsageError(f"{out} exists, is not empty and holds no scenario.toml (not a cfc_jax output folder); "
+                         "use another --out.")
+    ours = os.path.exists(path)  # a folder cfc_jax wrote: only then does --force remove anything
     os.makedirs(out, exist_ok=True)
-    if force:
+    if force and ours:
         import shutil
 
         for name in ("sweep", "summary.json", "optimize_checkpoint.npz", "optimize_progress.json"):
@@ -160,12 +177,25 @@ def _precheck(args, raw, scn) -> None:
     if args.command != "simulate" and scn["model"] == "both":
         raise UsageError(f"model = 'both' is for simulate; {args.command} runs one model ('reduced' or 'full').")
     models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
-    if args.command in ("simulate", "optimize"):  # sweep checks its grid itself, before any work
+    if args.command == "simulate":
         for m in models:  # raises ValueError naming the stability bound
             dt = resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True)
-            plan_steps(scn["t_final"], dt, 1 if args.command == "simulate" else 10)
+            _, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
+            from ._rollout import check_memory
+
+            check_memory((n_steps + 1) * 26 * 8 * 2, "the saved samples", "use a larger dt or a shorter t_final")
             if m == "full":
                 check_workspace(p, scn["t_final"])
+    if args.command == "sweep":  # the sweep's own checks, nothing computed or written
+        import numpy as np
+
+        from ._sweep import sweep
+
+        sweep(p, {k: np.asarray(v) for k, v in scn["grid"].items()}, model=scn["model"], t_final=scn["t_final"],
+              dt=scn.get("dt"), chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
+              integrator=scn["integrator"], _plan_only=True)
+    if args.command == "optimize":
+        optimize_cmd(args, raw, scn, plan_only=True)
 
 
 def _x64(args):
@@ -185,7 +215,8 @@ def _window_mean(r, t0, t1):
     import numpy as np
 
     t = np.asarray(r.t)
-    m = (t >= t0) & (t <= t1)
+    tol = 1e-9 * max(abs(t1), 1.0)
+    m = (t >= t0 - tol) & (t <= t1 + tol)
     return {k: float(np.mean(np.asarray(getattr(r, k))[m])) for k in ("xi", "F_err", "F_en")}
 
 
@@ -276,7 +307,7 @@ def _xi_plot(path, grid, names, sim, cf):
             ax.set_xlabel(names[1])
             ax.set_ylabel(names[0])
         ax.set_title(f"steady xi in the defect, {title}")
-    fig.savefig(path, dpi=100)
+    _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
 def sweep_cmd(args, raw, scn) -> dict:
@@ -328,7 +359,7 @@ def sweep_cmd(args, raw, scn) -> dict:
     return summary
 
 
-def optimize_cmd(args, raw, scn) -> dict:
+def optimize_cmd(args, raw, scn, plan_only: bool = False) -> dict:
     import numpy as np
 
     import cfc_jax
@@ -348,9 +379,12 @@ def optimize_cmd(args, raw, scn) -> dict:
         history.append({"step": k + 1, "loss": loss, **g})
 
     res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=steps,
-                                 t_final=scn["t_final"], dt=scn.get("dt"), aggregate=o.get("aggregate", "mean"),
+                                 t_final=scn["t_final"], dt=scn.get("dt", "auto"), aggregate=o.get("aggregate", "mean"),
                                  progress=None if not args.quiet else False, callback=record,
-                                 checkpoint=os.path.join(args.out, "optimize_checkpoint.npz"))
+                                 checkpoint=os.path.join(args.out, "optimize_checkpoint.npz") if not plan_only else None,
+                                 _plan_only=plan_only)
+    if plan_only:
+        return {}
     done = res.info["resumed_from_step"]
     hist = [{"step": i + 1, "loss": float(v), **{g: float(res.gain_history[g][i]) for g in gains}}
             for i, v in enumerate(res.loss_history)]
@@ -486,8 +520,9 @@ def main(argv=None) -> int:
             summary = _run_command(args)
         # Our own warnings (a scenario set aside, an optimization stopped early) are part of
         # the result and are reported with it; numpy's and matplotlib's are not the user's.
-        ours = [str(w.message) for w in caught if "cfc_jax" in str(getattr(w, "filename", ""))
-                or str(w.message).startswith("optimize_gains")]
+        from ._io import CfcWarning
+
+        ours = [str(w.message) for w in caught if issubclass(w.category, CfcWarning)]
         if ours:
             summary["warnings"] = ours
         if summary and args.command != "info":  # summary.json last: its presence marks a finished run

@@ -29,6 +29,11 @@ from collections.abc import Callable
 _PKG = os.path.dirname(os.path.abspath(__file__))
 
 
+class CfcWarning(RuntimeWarning):
+    """A warning about a result (a scenario set aside, an optimization stopped early):
+    the CLI reports these with the result."""
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from ._closed_loop import MODELS
-from ._io import Progress, code_version, write_npz
+from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
 from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, simulate
 from ._stability import max_stable_dt
@@ -281,6 +281,8 @@ def _check_scenarios(params: Params, scenarios, gains=()) -> dict:
 
 
 def _check_bounds(bounds, gains) -> dict:
+    if bounds is not None and not isinstance(bounds, dict):
+        raise ValueError(f"bounds must be a dict {{gain: (lo, hi)}}, got {bounds!r}.")
     bounds = dict(bounds or {})
     _check_names(bounds.keys(), "bounds")
     for g, b in bounds.items():
@@ -297,13 +299,28 @@ def _check_bounds(bounds, gains) -> dict:
     return bounds
 
 
-def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode, steps,
-              state_def) -> str:
+def _fingerprint(fn) -> str:
+    """Stable across processes: module, name and compiled code of a function (not its address)."""
+    code = getattr(fn, "__code__", None)
+    if code is None:
+        return f"{type(fn).__module__}.{type(fn).__qualname__}"
+    h = hashlib.sha256(code.co_code + repr((code.co_consts, code.co_names)).encode()).hexdigest()[:16]
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}:{h}"
+
+
+def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode, bounds,
+              opt, state_def) -> str:
+    if isinstance(cost, TrackingCost):
+        cost_id = ["tracking_cost"] + [None if v is None else float(v) for v in jax.tree_util.tree_leaves(
+            cost, is_leaf=lambda x: x is None)]
+    else:
+        cost_id = _fingerprint(cost)
     ident = dict(params={k: np.asarray(getattr(params, k)).tolist() for k in ARRAY_FIELDS}, profile=params.profile,
-                 cost=repr(cost) if isinstance(cost, TrackingCost) else getattr(cost, "__qualname__", repr(cost)),
-                 gains=list(gains), model=model, scenarios={k: v.tolist() for k, v in scenarios.items()},
-                 t_final=t_final, dt=dt, save_every=save_every, aggregate=aggregate, cvar_alpha=cvar_alpha,
-                 mode=mode, optimizer=state_def, dtype=str(jnp.result_type(float)), code=code_version())
+                 cost=cost_id, gains=list(gains), model=model, scenarios={k: v.tolist() for k, v in scenarios.items()},
+                 t_final=t_final, dt=dt, save_every=save_every, aggregate=aggregate, cvar_alpha=float(cvar_alpha),
+                 mode=mode, bounds={k: list(v) for k, v in sorted(bounds.items())},
+                 optimizer=["default" if opt is _DEFAULT_OPT else _fingerprint(opt.update), state_def],
+                 dtype=str(jnp.result_type(float)), code=code_version())
     ident["code"] = {k: v for k, v in ident["code"].items() if k != "commit"}
     return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -345,6 +362,7 @@ def optimize_gains(
     progress: bool | None = None,
     callback: Callable[[int, float, dict], Any] | None = None,
     checkpoint: str | None = None,
+    _plan_only: bool = False,
 ) -> OptimizeResult:
     """Minimize ``cost(simulate(params with gains))`` over ``gains`` by gradient descent.
 
@@ -380,7 +398,10 @@ def optimize_gains(
         and the histories are written there atomically; a call with the same arguments
         and an existing file continues from it, and gives the same result, bit for bit,
         as a run that was never interrupted (same code, same machine). A file from
-        another optimization or a damaged one is refused, naming it.
+        another optimization (other parameters, scenarios, gains, bounds, settings, cost
+        weights or cost code, optimizer kind, package code) or a damaged one is refused,
+        naming it. Not detected: another optimizer of the same kind with other
+        hyperparameters (an optax closure has no stable identity): use a new path.
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
@@ -429,10 +450,19 @@ def optimize_gains(
         raise ValueError(f"at the start gains {check_stable(g0)}; give a smaller dt (or dt='auto').")
     if unstable0:
         warnings.warn(f"optimize_gains: scenario(s) {unstable0} set aside: at the start gains dt={dt:g} s is beyond "
-                      "their stability bound.", RuntimeWarning, stacklevel=2)
+                      "their stability bound.", CfcWarning, stacklevel=2)
     if model == "full":
         for q in scen_params:
             check_workspace(q, t_final)
+    if checkpoint is not None:
+        checkpoint = os.fspath(checkpoint)
+        folder = os.path.dirname(os.path.abspath(checkpoint))
+        if os.path.isdir(checkpoint):
+            raise ValueError(f"checkpoint={checkpoint!r} is a folder; give a file path such as {checkpoint}/ck.npz.")
+        if not os.path.isdir(folder):
+            raise ValueError(f"checkpoint={checkpoint!r}: the folder {folder} does not exist.")
+    if _plan_only:  # every check that needs no compilation passed
+        return None
     lo = np.array([math.log(bounds[g][0]) if g in bounds else -np.inf for g in gains])
     hi = np.array([math.log(bounds[g][1]) if g in bounds else np.inf for g in gains])
     global _DEFAULT_OPT
@@ -475,11 +505,11 @@ def optimize_gains(
     newly = div0 & ~np.asarray(exclude)
     if newly.any():
         warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(newly).tolist()} set aside: they diverge at the "
-                      "start gains.", RuntimeWarning, stacklevel=2)
+                      "start gains.", CfcWarning, stacklevel=2)
     exclude = exclude | jnp.asarray(div0)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,
-                      int(steps), str(treedef))
+                      bounds, opt, str(treedef))
     losses, hist = [], []  # the aggregate over healthy scenarios at each step's start, and its gains
     done = 0
     if checkpoint is not None and os.path.exists(checkpoint):
@@ -505,7 +535,7 @@ def optimize_gains(
         if stopped:
             x = x_prev
             warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}; the gains of step {k} are kept.",
-                          RuntimeWarning, stacklevel=2)
+                          CfcWarning, stacklevel=2)
             break
         losses.append(val)
         hist.append(gd_prev)
@@ -577,8 +607,18 @@ def pareto_front(
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
+    check_choice("model", model, MODELS)
+    check_unbatched(params, "pareto_front")
     dt = resolve_dt(params, model, "rk4", t_final, dt, True)
-    ratios = jnp.asarray(np.asarray(ratios, dtype=float))
+    t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    r_np = np.asarray(ratios, dtype=float)
+    if r_np.ndim != 1 or r_np.size == 0 or not np.all(np.isfinite(r_np)) or np.any(r_np <= 0):
+        raise ValueError(f"ratios must be a non-empty 1-D array of positive weights w_xi / w_F, got {ratios!r}.")
+    window = tracking_cost(1.0, 1.0, t_start=t_start, t_end=t_end)
+    if not np.any(np.asarray(window.window_mask(np.arange(n_seg + 1) * save_every * dt))):
+        raise ValueError(f"the cost window t in [{t_start:g}, {t_end if t_end is not None else t_final:g}] s holds no "
+                         f"saved sample of the run (0 to {n_seg * save_every * dt:g} s).")
+    ratios = jnp.asarray(r_np)
     opt = default_optimizer()
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
 

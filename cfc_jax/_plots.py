@@ -55,10 +55,13 @@ def fig14(full, reduced=None, path=None, title="Section 5.2: combined force cont
         t = np.asarray(full.t)
         ax.set_title(label, loc="left", fontsize=10)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(title)
     if path is not None:
-        fig.savefig(path, dpi=110)
+        from ._io import atomic_write
+
+        atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
     return fig

@@ -205,6 +205,8 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
     if isinstance(dt, jax.core.Tracer):
         raise ValueError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
     dt = DEFAULT_DT[model] if dt is None else dt
+    if isinstance(dt, bool):
+        raise ValueError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.")
     try:
         dt = float(dt)
     except (TypeError, ValueError):
@@ -303,7 +305,11 @@ def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
     n_steps = max(1, int(round(steps)))
     if save_every is None:
         save_every = 1
-    if isinstance(save_every, bool) or not float(save_every).is_integer() or int(save_every) < 1:
+    try:
+        whole = not isinstance(save_every, bool) and float(save_every).is_integer() and int(save_every) >= 1
+    except (TypeError, ValueError):
+        whole = False
+    if not whole:
         raise ValueError(f"save_every must be a whole number >= 1, got {save_every!r}.")
     save_every = int(save_every)
     if save_every > n_steps:
@@ -392,10 +398,16 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     Returns ``{"settled", "reason", "t_window", "F_en_range", "xi_range"}`` (plain Python).
     """
     t = np.asarray(rollout.t)
-    m = t >= t[-1] - window * (t[-1] - t[0]) - 1e-12
+    if t.ndim != 1:
+        raise ValueError(f"settled takes one run (t of shape (T,)), got t of shape {t.shape}; index the batch first.")
+    m = t >= t[-1] - window * (t[-1] - t[0]) * (1 + 1e-9)
     if bool(np.asarray(rollout.diverged)):
         return {"settled": False, "reason": f"diverged at t = {float(rollout.t_diverged):.4g} s",
                 "t_window": [float(t[m][0]), float(t[-1])], "F_en_range": None, "xi_range": None}
+    if int(m.sum()) < 3:
+        return {"settled": False, "reason": f"only {int(m.sum())} saved sample(s) in the last {window:.0%} of the run: "
+                "save more often to tell", "t_window": [float(t[m][0]), float(t[-1])], "F_en_range": None,
+                "xi_range": None}
     F, xi, c = np.asarray(rollout.F_en)[m], np.asarray(rollout.xi)[m], np.asarray(rollout.in_contact)[m]
     F_end, k_e = abs(float(params.F_end)), float(params.k_e)
     dF, dxi = float(np.ptp(F)), float(np.ptp(xi))

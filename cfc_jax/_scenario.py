@@ -51,6 +51,9 @@ OPTIMIZE = {"gains": list, "w_F": float, "w_xi": float, "w_u": float, "t_start":
 SECTIONS = ("params", "grid", "optimize")
 
 
+MAX_AXIS = 10**6
+
+
 class ScenarioError(ValueError):
     """A scenario that cannot run: unknown name, wrong type, bad value, bad file."""
 
@@ -95,6 +98,8 @@ def parse_axis(name: str, text) -> list:
             raise ScenarioError(f"grid axis {name}={text!r}: expected start:stop:count with numbers.") from None
         if n < 1:
             raise ScenarioError(f"grid axis {name}={text!r} is empty (count must be >= 1).")
+        if n > MAX_AXIS:
+            raise ScenarioError(f"grid axis {name}={text!r} has {n:,} values, more than {MAX_AXIS:,} per axis.")
         vals = np.linspace(a, b, n).tolist()
     elif isinstance(text, str):
         parts = [s for s in text.split(",") if s.strip()]
@@ -144,6 +149,9 @@ def resolve(raw: dict) -> dict:
     for k, typ in TOP.items():
         if k in raw:
             v = raw[k]
+            if k == "dt" and v == "auto":  # a step inside the stability bound, picked by the run
+                scn[k] = v
+                continue
             if typ is float:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise ScenarioError(f"{k} must be a number, got {v!r}.")

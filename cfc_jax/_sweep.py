@@ -287,6 +287,7 @@ def sweep(
     progress: bool | None = None,
     check_stability: bool = True,
     force: bool = False,
+    _plan_only: bool = False,
 ) -> SweepResult:
     """Simulate every combination of ``grid`` and reduce each run to design metrics.
 
@@ -391,6 +392,10 @@ def sweep(
               "jaxlib": code["jaxlib"]},
     )
     ident_sha = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+    if out is not None:
+        _check_out_folder(out)
+    if _plan_only:  # every check passed; the CLI asks this before it writes anything
+        return None
     chunk_dir = None
     if out is not None:
         chunk_dir = _open_store(out, identity, n_chunks, total, code, force)
@@ -413,7 +418,7 @@ def sweep(
         lo, hi = c * chunk, min(total, (c + 1) * chunk)
         path = None if chunk_dir is None else os.path.join(chunk_dir, f"{c:06d}.npz")
         if path is not None and os.path.exists(path):
-            stored = _read_chunk(path, ident_sha, hi - lo)
+            stored = _read_chunk(path, ident_sha, hi - lo, c)
             for k in METRIC_UNITS:
                 results[k][lo:hi] = stored[k]
             bar.update(hi, skipped=True)
@@ -426,7 +431,8 @@ def sweep(
         for k in METRIC_UNITS:
             results[k][lo:hi] = np.asarray(m[k])[: hi - lo]
         if path is not None:
-            write_npz(path, identity_sha256=np.array(ident_sha), **{k: results[k][lo:hi] for k in METRIC_UNITS})
+            write_npz(path, identity_sha256=np.array(ident_sha), chunk_index=np.array(c),
+                      **{k: results[k][lo:hi] for k in METRIC_UNITS})
         computed += hi - lo
         bar.update(hi)
     bar.close()
@@ -445,13 +451,15 @@ def sweep(
     return res
 
 
-def _read_chunk(path: str, ident_sha: str, n: int) -> dict:
+def _read_chunk(path: str, ident_sha: str, n: int, index: int) -> dict:
     """A stored chunk, checked: written by this sweep, every metric, the right length."""
     why = None
     try:
         with open(path, "rb") as fh, np.load(fh) as z:
             if "identity_sha256" not in z.files or str(z["identity_sha256"]) != ident_sha:
                 why = "it was written by another sweep"
+            elif "chunk_index" not in z.files or int(z["chunk_index"]) != index:
+                why = f"it holds chunk {int(z['chunk_index']) if 'chunk_index' in z.files else '?'}, not chunk {index}"
             else:
                 out = {k: np.asarray(z[k]) for k in METRIC_UNITS if k in z.files}
                 if len(out) != len(METRIC_UNITS) or any(v.shape != (n,) for v in out.values()):
@@ -499,9 +507,23 @@ def _closed_form_grid(params: Params, axes: dict, shape: tuple) -> dict:
     return {k: np.broadcast_to(np.asarray(v), shape).copy() for k, v in out.items()}
 
 
-def _open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, force: bool) -> str:
+def _check_out_folder(out) -> None:
+    out = os.fspath(out)
+    if not out.strip():
+        raise ValueError("out is empty; give a folder name (or out=None for no store).")
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"out={out!r} is a file, not a folder.")
+    parent = os.path.abspath(out)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"out={out!r}: {parent} is a file, so no folder can be made under it.")
+    chunks = os.path.join(out, "chunks")
+    if os.path.exists(chunks) and not os.path.isdir(chunks):
+        raise ValueError(f"{chunks} is a file; out={out!r} is not a cfc_jax sweep folder.")
+
+
+def _open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, force: bool) -> str:
     os.makedirs(out, exist_ok=True)
     manifest = os.path.join(out, "manifest.json")
     chunk_dir = os.path.join(out, "chunks")

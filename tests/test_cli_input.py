@@ -284,3 +284,31 @@ def test_reproduce_reports_a_failing_script_in_one_line(run, tmp_path, monkeypat
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and "fig14_full_model.py failed with exit code 1" in lines[0]
     assert "the figure could not be drawn" in lines[0]
+
+
+def test_force_never_touches_a_folder_cfc_jax_did_not_write(run, tmp_path):
+    mine = tmp_path / "mine"
+    (mine / "sweep").mkdir(parents=True)
+    (mine / "sweep" / "data.csv").write_text("precious")
+    (mine / "summary.json").write_text("{}")
+    _refused(run("simulate", "--model", "reduced", "--set", "t_final=0.05", "--out", str(mine), "--force"),
+             "not a cfc_jax output folder")
+    assert (mine / "sweep" / "data.csv").read_text() == "precious" and (mine / "summary.json").read_text() == "{}"
+
+
+def test_refusals_come_before_the_output_folder_is_written(run, tmp_path):
+    out = tmp_path / "s"
+    _refused(run("sweep", "--grid", "k_k=1000:30000:4", "--set", "dt=0.5", "--set", "t_final=0.5", "--out", str(out)),
+             "stability bound")
+    _refused(run("optimize", "--set", "optimize.t_start=20", "--set", "t_final=0.5", "--out", str(out)), "no saved sample")
+    _refused(run("sweep", "--grid", "k_k=1,2", "--chunk-size", "0", "--out", str(out)), "chunk_size")
+    assert not out.exists()
+
+
+def test_argument_errors_are_one_line_with_a_suggestion(capsys):
+    from cfc_jax._cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--model", "Full"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "Did you mean 'full'" in err

@@ -289,3 +289,50 @@ def test_optimization_whose_every_scenario_diverges_at_the_start_is_refused():
     with pytest.raises(ValueError, match="every scenario diverges"):
         cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), model="full", t_final=0.05, dt=1e-4, steps=1,
                                progress=False)
+
+
+# ---------------------------------------------------------------- found by a hostile review
+
+
+def test_settled_needs_samples_in_its_window():
+    p = cfc_jax.paper_params(k_k=10.0)
+    coarse = cfc_jax.simulate(p, t_final=0.5, save_every=250)  # 3 samples: 1 in the last 10 %
+    s = cfc_jax.settled(coarse, p)
+    assert s["settled"] is False and "saved sample" in s["reason"]
+    assert cfc_jax.settled(cfc_jax.simulate(p, t_final=0.5), p)["settled"] is False  # still moving
+
+
+def test_a_chunk_in_the_wrong_place_is_refused(tmp_path):
+    import shutil
+
+    p = cfc_jax.case_study_params()
+    grid = dict(k_k=np.linspace(0.0, 500.0, 9), k_e=np.array([1000.0, 3000.0]))
+    cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path))
+    shutil.copy(tmp_path / "chunks" / "000000.npz", tmp_path / "chunks" / "000001.npz")
+    with pytest.raises(ValueError, match="000001.npz is damaged or foreign: it holds chunk 0, not chunk 1"):
+        cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path))
+
+
+def test_checkpoint_of_other_bounds_or_cost_code_is_refused(tmp_path):
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.004)
+    kw = dict(gains=("k_k",), t_final=0.5, dt=1e-3, progress=False, checkpoint=str(tmp_path / "ck.npz"))
+    cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=1, **kw)
+    # the same weights written as floats resume; other bounds or another cost do not
+    assert cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), steps=1, **kw).info["resumed_from_step"] == 1
+    with pytest.raises(ValueError, match="belongs to another optimization"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=2, bounds={"k_k": (1.0, 2000.0)}, **kw)
+    with pytest.raises(ValueError, match="belongs to another optimization"):
+        cfc_jax.optimize_gains(p, lambda r: jnp.mean(r.xi**2), steps=2, **kw)
+    with pytest.raises(ValueError, match="is a folder"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=1, **dict(kw, checkpoint=str(tmp_path)))
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [(dict(t_start=5.0, t_final=0.5), "holds no"), (dict(ratios=[-1.0, 1e6]), "positive"), (dict(ratios=[]), "non-empty")],
+)
+def test_pareto_front_refuses_impossible_requests(kw, match):
+    args = dict(ratios=[1e6, 1e7], t_final=0.5, dt=1e-3, steps=1)
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        cfc_jax.pareto_front(cfc_jax.case_study_params(), args.pop("ratios"), **args)

@@ -15,7 +15,7 @@ import sys
 import time
 
 from ._io import atomic_write as _atomic_write
-from ._io import dumps, version_text
+from ._io import check_folder, dumps, version_text
 
 EXAMPLES = {
     "simulate": "cfc-jax simulate --out results --set k_k=12000 --set model=full",
@@ -105,25 +105,10 @@ def _scenario(args):
     return raw, resolve(raw)
 
 
-def _check_out(out: str) -> None:
-    """An output folder that can be written: not empty, not a file, not under a file, writable."""
-    if not out or not out.strip():
-        raise UsageError("--out is empty; give a folder name.")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UsageError(f"--out {out} is a file, not a folder.")
-    parent = os.path.abspath(out)
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        raise UsageError(f"--out {out}: {parent} is a file, so no folder can be made under it.")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"--out {out}: {parent} is not writable.")
-
-
-def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> None:
+def _prepare_out(out: str, scenario_toml: str, force: bool) -> None:
     """Refuse a folder that holds another scenario's results or (without ``--force``) finished
     results of this one; an interrupted run's folder (no ``summary.json`` yet) is taken up again."""
-    _check_out(out)
+    check_folder(out, "--out" if not out.strip() else f"--out {out}")
     path = os.path.join(out, "scenario.toml")
     finished = os.path.exists(os.path.join(out, "summary.json"))
     if os.path.exists(path):
@@ -153,7 +138,6 @@ def _prepare_out(out: str, scenario_toml: str, force: bool, resumable: bool) -> 
                 shutil.rmtree(target)
             elif os.path.exists(target):
                 os.unlink(target)
-    del resumable  # every command resumes what it saved; see each command
     _atomic_write(path, scenario_toml)
     _atomic_write(os.path.join(out, "VERSION"), version_text())
 
@@ -428,7 +412,7 @@ def reproduce_cmd(args) -> dict:
     scn_text = "# cfc-jax reproduce: every figure with the scripts' defaults\n"
     if os.path.exists(os.path.join(args.out, "index.md")) and not args.force:
         raise UsageError(f"{args.out} already holds a reproduction (index.md); use another --out, or --force.")
-    _prepare_out(args.out, scn_text, args.force, resumable=True)
+    _prepare_out(args.out, scn_text, args.force)
     rows = []
     for script, sub, what in FIGURE_SCRIPTS:
         out = os.path.join(args.out, sub)
@@ -498,7 +482,7 @@ def _run_command(args) -> dict:
             return {}
         _x64(args)
         _precheck(args, raw, scn)
-        _prepare_out(args.out, text, args.force, resumable=args.command in ("sweep", "optimize"))
+        _prepare_out(args.out, text, args.force)
         summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
             args, raw, scn)
     return summary

@@ -73,6 +73,22 @@ def atomic_write(path: str, data: bytes | str | Callable[[io.BufferedWriter], No
         os.close(dfd)
 
 
+def check_folder(out: str, label: str) -> None:
+    """A folder that can be made and written: a non-empty name, not a file, not under a
+    file, writable. ``ValueError`` in one line starting with ``label`` otherwise."""
+    if not out or not out.strip():
+        raise ValueError(f"{label.split('=')[0]} is empty; give a folder name.")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"{label} is a file, not a folder.")
+    parent = os.path.abspath(out)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"{label}: {parent} is a file, so no folder can be made under it.")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{label}: {parent} is not writable.")
+
+
 def json_safe(obj):
     """``obj`` with every non-finite float replaced by ``None`` (JSON has no NaN)."""
     if isinstance(obj, dict):

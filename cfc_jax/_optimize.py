@@ -35,7 +35,7 @@ import optax
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
-from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, simulate
+from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, seconds, simulate
 from ._stability import max_stable_dt
 
 AGGREGATES = ("mean", "worst", "cvar")
@@ -420,8 +420,8 @@ def optimize_gains(
     if np.any(g0 <= 0):
         raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
     bounds = _check_bounds(bounds, gains)
-    t_final = float(t_final)
-    dt = resolve_dt(params, model, "rk4", t_final if t_final > 0 else 1.0, dt, False)
+    t_final = seconds("t_final", t_final)
+    dt = resolve_dt(params, model, "rk4", t_final, dt, False)
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
     if isinstance(cost, TrackingCost):
         ts = np.arange(n_seg + 1) * save_every * dt
@@ -479,7 +479,7 @@ def optimize_gains(
     try:
         loss, probe, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
                                       cost)
-    except TypeError as e:  # an unhashable optimizer or cost: compile for this call only
+    except TypeError as e:  # the compiled programs are cached by structure: the key must hash
         raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
     args = (params, scen_j, cost_arg)
     try:

@@ -169,6 +169,28 @@ def check_unbatched(p: Params, what: str = "simulate") -> None:
             )
 
 
+def seconds(name: str, value, accepted: str = "") -> float:
+    """``value`` as a positive finite number of seconds, or a one-line ``ValueError`` naming ``name``."""
+    bad = ValueError(f"{name} must be a positive finite number of seconds{accepted}, got {value!r}.")
+    if isinstance(value, bool):
+        raise bad
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise bad from None
+    if not (math.isfinite(v) and v > 0):
+        raise bad
+    return v
+
+
+def settle_bands(F_end, k_e, F_abs, xi_abs, rtol=SETTLED_RTOL):
+    """The bands of ``settled`` [N], [m]: ``rtol`` of ``max(|F_end|, |F_en|)`` and of
+    ``max(|xi|, |F_end| / k_e)``, from the largest magnitudes in the window (numpy or traced)."""
+    F_end = jnp.abs(F_end)
+    return (rtol * jnp.maximum(jnp.maximum(F_end, F_abs), 1e-12),
+            rtol * jnp.maximum(jnp.maximum(xi_abs, F_end / k_e), 1e-15))
+
+
 def _nice_floor(x: float) -> float:
     """Largest ``{1, 2, 5} x 10^k`` not above ``x``."""
     e = math.floor(math.log10(x))
@@ -204,15 +226,7 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
         return auto_dt(model, max_stable_dt(p, model, integrator, t_final)[0])
     if isinstance(dt, jax.core.Tracer):
         raise ValueError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
-    dt = DEFAULT_DT[model] if dt is None else dt
-    if isinstance(dt, bool):
-        raise ValueError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.")
-    try:
-        dt = float(dt)
-    except (TypeError, ValueError):
-        raise ValueError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.") from None
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}.")
+    dt = seconds("dt", DEFAULT_DT[model] if dt is None else dt, ", None or 'auto'")
     if concrete and check:
         bound, (lam, label) = max_stable_dt(p, model, integrator, t_final)
         if dt > bound:
@@ -290,12 +304,7 @@ def check_memory(n_bytes: float, what: str, hint: str) -> None:
 
 def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
     """Validate a horizon and a save interval; ``(t_final, n_steps, save_every, n_seg)``."""
-    try:
-        t_final = float(t_final)
-    except (TypeError, ValueError):
-        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.") from None
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.")
+    t_final = seconds("t_final", t_final)
     if t_final < dt * (1 - 1e-9):
         raise ValueError(f"t_final={t_final:g} s is shorter than one step dt={dt:g} s.")
     steps = t_final / dt
@@ -368,8 +377,8 @@ def simulate(
     if not isinstance(params, Params):
         raise TypeError(f"params must be a cfc_jax.Params, got {type(params).__name__}.")
     check_unbatched(params)
-    dt = resolve_dt(params, model, integrator, 1.0 if not _finite_pos(t_final) else float(t_final), dt,
-                    check_stability)
+    t_final = seconds("t_final", t_final)
+    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability)
     t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
     n_fields = 14 if model == "reduced" else 26
     check_memory((n_seg + 1) * n_fields * jnp.zeros((), float).dtype.itemsize * 2, "the saved samples",
@@ -378,14 +387,6 @@ def simulate(
         check_workspace(params, t_final)
     return _run(params, dt, model=model, integrator=integrator, n_seg=n_seg, save_every=save_every,
                 checkpoint=bool(checkpoint))
-
-
-def _finite_pos(x) -> bool:
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return False
-    return math.isfinite(x) and x > 0
 
 
 def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rtol: float = SETTLED_RTOL) -> dict:
@@ -411,8 +412,7 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     F, xi, c = np.asarray(rollout.F_en)[m], np.asarray(rollout.xi)[m], np.asarray(rollout.in_contact)[m]
     F_end, k_e = abs(float(params.F_end)), float(params.k_e)
     dF, dxi = float(np.ptp(F)), float(np.ptp(xi))
-    sF = rtol * max(F_end, float(np.max(np.abs(F))), 1e-12)
-    sxi = rtol * max(float(np.max(np.abs(xi))), F_end / k_e, 1e-15)
+    sF, sxi = (float(b) for b in settle_bands(F_end, k_e, np.max(np.abs(F)), np.max(np.abs(xi)), rtol))
     reasons = []
     if c.any() and not c.all():
         reasons.append(f"contact made and lost {int(np.sum(c[1:] != c[:-1]))} times")

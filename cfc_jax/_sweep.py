@@ -27,17 +27,18 @@ from . import _closed_loop
 from ._closed_form import peak_rate, steady_state
 from ._environment import in_defect
 from ._integrators import INTEGRATORS
-from ._io import Progress, code_version, write_json, write_npz
+from ._io import Progress, check_folder, code_version, write_json, write_npz
 from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, suggest
 from ._rollout import (
     MAX_STEPS,
-    SETTLED_RTOL,
     SETTLED_WINDOW,
     auto_dt,
     check_memory,
     check_workspace,
     integrate,
     plan_steps,
+    seconds,
+    settle_bands,
     signals,
 )
 from ._stability import max_stable_dt
@@ -146,9 +147,8 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
         return jnp.where(bad | ~entered, nan, v)
 
     # the same rule as cfc_jax.settled, evaluated at every step of the window
-    F_end = jnp.abs(p.F_end)
-    F_scale = SETTLED_RTOL * jnp.maximum(jnp.maximum(F_end, jnp.maximum(jnp.abs(acc.F_lo), jnp.abs(acc.F_hi))), 1e-12)
-    xi_scale = SETTLED_RTOL * jnp.maximum(jnp.maximum(jnp.abs(acc.xi_lo), jnp.abs(acc.xi_hi)), F_end / p.k_e)
+    F_scale, xi_scale = settle_bands(p.F_end, p.k_e, jnp.maximum(jnp.abs(acc.F_lo), jnp.abs(acc.F_hi)),
+                                     jnp.maximum(jnp.abs(acc.xi_lo), jnp.abs(acc.xi_hi)))
     contact_steady = (acc.n_win_contact == 0) | (acc.n_win_contact == acc.n_win)
     is_settled = (~bad & contact_steady & (acc.F_hi - acc.F_lo <= F_scale) & (acc.xi_hi - acc.xi_lo <= xi_scale))
 
@@ -335,19 +335,8 @@ def sweep(
     check_choice("integrator", integrator, INTEGRATORS)
     if isinstance(n_save, bool) or not isinstance(n_save, (int, np.integer)) or n_save < 1:
         raise ValueError(f"n_save must be a whole number >= 1, got {n_save!r}.")
-    if dt is not None:
-        try:
-            dt = float(dt)
-        except (TypeError, ValueError):
-            raise ValueError(f"dt must be a positive number of seconds or None, got {dt!r}.") from None
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}.")
-    try:
-        t_final = float(t_final)
-    except (TypeError, ValueError):
-        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.") from None
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ValueError(f"t_final must be a positive number of seconds, got {t_final!r}.")
+    dt = None if dt is None else seconds("dt", dt, " or None")
+    t_final = seconds("t_final", t_final)
     axes = _grid_axes(params, grid)
     fixed = _fixed(params, axes)
     shape = tuple(len(v) for v in axes.values())
@@ -509,15 +498,7 @@ def _closed_form_grid(params: Params, axes: dict, shape: tuple) -> dict:
 
 def _check_out_folder(out) -> None:
     out = os.fspath(out)
-    if not out.strip():
-        raise ValueError("out is empty; give a folder name (or out=None for no store).")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"out={out!r} is a file, not a folder.")
-    parent = os.path.abspath(out)
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        raise ValueError(f"out={out!r}: {parent} is a file, so no folder can be made under it.")
+    check_folder(out, f"out={out!r}")
     chunks = os.path.join(out, "chunks")
     if os.path.exists(chunks) and not os.path.isdir(chunks):
         raise ValueError(f"{chunks} is a file; out={out!r} is not a cfc_jax sweep folder.")

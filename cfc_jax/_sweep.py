@@ -256,8 +256,11 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64):
     shape = [len(axes[n]) for n in names]
     extra = np.stack([rng.integers(0, s, size=max(0, n_check - len(corners))) for s in shape], axis=1)
     bound, worst = np.inf, None
+    base = {k: np.asarray(getattr(params, k)) for k in ARRAY_FIELDS}
     for idx in np.concatenate([corners, extra]):
-        p = params.replace(**{n: float(axes[n][i]) for n, i in zip(names, idx)})
+        # values already validated by _grid_axes: no Params construction per combination
+        vals = dict(base, **{n: np.asarray(axes[n][i]) for n, i in zip(names, idx)})
+        p = _unflatten(params.profile, [vals[k] for k in ARRAY_FIELDS])
         if model == "full":
             check_workspace(p, t_final)
         b = max_stable_dt(p, model, integrator, t_final)[0]

@@ -27,6 +27,7 @@ from ._optimize import (
 )
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, xi_0
 from ._rollout import DEFAULT_DT, Rollout, check_workspace, settled, simulate
+from ._sincos import sincos
 from ._stability import max_stable_dt, modes
 from ._sweep import SweepResult, rollout_metrics, sweep, use_host_devices
 from ._trajectory import desired_tangential
@@ -75,6 +76,7 @@ __all__ = [
     "rollout_metrics",
     "settled",
     "simulate",
+    "sincos",
     "steady_state",
     "surface",
     "sweep",

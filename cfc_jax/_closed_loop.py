@@ -89,7 +89,7 @@ def reduced(p: Params, t, x: ReducedState):
     return dx, signals
 
 
-def full(p: Params, t, x: FullState):
+def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     r"""Full nonlinear closed loop in joint space.
 
     Control (eq 22 mapped to joints by ``u = J^T U``): with ``v_hat = E theta'_hat =
@@ -101,10 +101,14 @@ def full(p: Params, t, x: FullState):
 
     Plant, eq (1): ``M q'' = u - C q' - F - G + J^T lambda`` with
     ``lambda = [-mu |F_en| sign(c_tau'), -F_en]`` (eq 74, friction opposing motion).
+
+    ``trig(q1, q2, t) -> Trig`` evaluates the trigonometry (default: ``cfc_jax.sincos``
+    behind conditionals, ``cfc_jax._manipulator.trig_isolated``); the tests pass one built on
+    ``jnp.sin``/``jnp.cos`` to check that whole rollouts agree to round-off.
     """
     pos_d, vel_d, acc_d = desired_tangential(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
-    tr = man.trig_isolated(x.q1, x.q2, t)
+    tr = trig(x.q1, x.q2, t)
     c_tau, c_n = man.forward_kinematics(p, tr)
     j11, j12, j21, j22 = man.jacobian(p, tr)
     v_tau = j11 * x.w1 + j12 * x.w2  # eq (3)

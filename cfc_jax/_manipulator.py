@@ -1,8 +1,9 @@
 r"""The two-link planar manipulator: eqs (1)-(11) and (65)-(73).
 
 Everything is written out for the 2x2 case (closed-form inverses, trigonometry of
-``q2 - q1`` from the angle-sum identities) so that one evaluation costs four
-transcendental calls: ``sin, cos`` of ``q1`` and ``q2``.
+``q2 - q1`` from the angle-sum identities) so that one evaluation needs the sines and
+cosines of ``q1`` and ``q2`` only, from two calls of ``cfc_jax.sincos`` (one argument
+reduction and two short polynomials each, docs/perf_notes.md).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import Params
+from ._sincos import quadrant, reduced_kernels, sincos
 
 
 class Trig(NamedTuple):
@@ -28,19 +30,36 @@ class Trig(NamedTuple):
 
 
 def trig(q1, q2) -> Trig:
-    s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
+    """The six trigonometric terms of ``(q1, q2)`` [rad]; ``q2 - q1`` by the angle-sum identities."""
+    (s1, c1), (s2, c2) = sincos(q1), sincos(q2)
+    return Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
+
+
+def _kernels(q1, q2):
+    return reduced_kernels(q1) + reduced_kernels(q2)
+
+
+def _finish(n1, s1, c1, n2, s2, c2) -> Trig:
+    (s1, c1), (s2, c2) = quadrant(n1, s1, c1), quadrant(n2, s2, c2)
     return Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
 
 
 def trig_isolated(q1, q2, token) -> Trig:
-    """``trig`` evaluated behind a conditional on the unbatched runtime scalar ``token``.
+    """``trig`` evaluated behind conditionals on the unbatched runtime scalar ``token``.
 
-    XLA's CPU fusion recomputes a shared ``sin``/``cos`` inside every fusion that reads it:
-    the full model's RK4 step held 60 sines where 8 suffice (docs/perf_notes.md). Fusion does not
-    cross a conditional, so the four transcendentals are computed once per evaluation.
-    Under ``vmap`` over ``token`` the conditional becomes a select (correct, no gain).
+    XLA's CPU fusion recomputes a shared value inside every fusion that reads it: with
+    ``jnp.sin``/``jnp.cos`` the full model's RK4 step held 60 sines where 8 suffice
+    (docs/perf_notes.md), and the polynomial ``sincos`` is duplicated the same way (each of
+    ``sin x``, ``cos x`` selects from both kernels by quadrant). Fusion does not cross a
+    conditional: the first one computes the reduction and the two kernels of each angle once,
+    the second applies the quadrants and the angle-sum identities once. Measured on the full
+    model (B 4096, 2 host devices): 1.6x (f32) and 1.8x (f64) faster than without them
+    (BENCHMARKS.md). Under ``vmap`` over ``token`` the conditionals become selects (correct,
+    no gain).
     """
-    return jax.lax.cond(jnp.isfinite(token), trig, trig, q1, q2)
+    pred = jnp.isfinite(token)
+    k = jax.lax.cond(pred, _kernels, _kernels, q1, q2)
+    return jax.lax.cond(pred, _finish, _finish, *k)
 
 
 def forward_kinematics(p: Params, tr: Trig):

@@ -1,8 +1,10 @@
 """The arithmetic floor of one step: XLA's own count of flops and transcendentals in the
 compiled full-model step, against this CPU's measured throughput for each.
 
-floor [ns per sample-step] = flops / (measured flop rate) + transcendentals / (measured rate)
-for a batch large enough that every op is vectorized; compared with the measured step.
+floor [ns per sample-step] = flops / (measured flop rate) + transcendentals / (measured rate),
+the rates measured on this machine with every core busy (a 32-deep FMA chain and a chain of
+jnp.tanh, the transcendental left in the step, on 4M elements); compared with the measured
+step at several batches, with the compile time of each program.
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="example: python benchmarks/floor.py --dtype float32")
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
-    ap.add_argument("--batch", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--batches", type=int, nargs="+", default=[4096, 65536, 1 << 20])
+    ap.add_argument("--sample-steps", type=float, default=2e7, help="work per timed run (steps = this / batch)")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
     import jax
@@ -45,22 +47,6 @@ def main(argv=None):
     import cfc_jax
 
     p = cfc_jax.paper_params()
-    B, n = args.batch, args.steps
-    run = jax.jit(jax.vmap(lambda k: cfc_jax.simulate(p.replace(k_k=k), "full", t_final=n * 1e-4, dt=1e-4,
-                                                      save_every=n, check_stability=False).q[-1]))
-    kk = jnp.linspace(1000.0, 30000.0, B)
-    comp = run.lower(kk).compile()
-    cost = comp.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    # XLA's cost analysis counts a while loop's body once, not times its trip count: the
-    # totals are one RK4 step of the whole batch (plus the set-up outside the loop)
-    flops = float(cost.get("flops", 0.0)) / B
-    trans = float(cost.get("transcendentals", 0.0)) / B
-    jax.block_until_ready(comp(kk))
-    t0 = time.perf_counter()
-    jax.block_until_ready(comp(kk))
-    step_ns = (time.perf_counter() - t0) / (B * n) * 1e9
-
     x = jnp.linspace(0.1, 1.0, 1 << 22).astype(args.dtype)
 
     def fma_chain(v):
@@ -68,21 +54,54 @@ def main(argv=None):
             v = v * 1.0001 + 0.0001
         return v
 
-    def sin_chain(v):
+    def tanh_chain(v):
         for _ in range(8):
-            v = jnp.sin(v) + 0.5
+            v = jnp.tanh(v) + 0.5
+        return v
+
+    def sincos_chain(v):
+        for _ in range(8):
+            s, c = cfc_jax.sincos(v)
+            v = s + c
         return v
 
     flop_rate = _rate(jax.jit(fma_chain), x, 64)
-    trans_rate = _rate(jax.jit(sin_chain), x, 8)
-    floor_ns = (flops / flop_rate + trans / trans_rate) * 1e9
-    rows = [dict(dtype=args.dtype, batch=B, flops_per_step=flops, transcendentals_per_step=trans,
-                 flop_rate_G=flop_rate / 1e9, sin_rate_G=trans_rate / 1e9, floor_ns=floor_ns, measured_ns=step_ns,
-                 measured_over_floor=step_ns / floor_ns)]
+    trans_rate = _rate(jax.jit(tanh_chain), x, 8)
+    sincos_rate = _rate(jax.jit(sincos_chain), x, 8)
+    rows = []
+    for B in args.batches:
+        n = int(min(1000, max(10, args.sample_steps // B)))
+        run = jax.jit(jax.vmap(lambda k: cfc_jax.simulate(p.replace(k_k=k), "full", t_final=n * 1e-4, dt=1e-4,
+                                                          save_every=n, check_stability=False).q[-1]))
+        kk = jnp.linspace(1000.0, 30000.0, B).astype(args.dtype)
+        t0 = time.perf_counter()
+        comp = run.lower(kk).compile()
+        compile_s = time.perf_counter() - t0
+        cost = comp.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        # XLA's cost analysis counts a while loop's body once, not times its trip count: the
+        # totals are one RK4 step of the whole batch (plus the set-up outside the loop)
+        flops = float(cost.get("flops", 0.0)) / B
+        trans = float(cost.get("transcendentals", 0.0)) / B
+        jax.block_until_ready(comp(kk))
+        best = float("inf")
+        for _ in range(2):
+            t0 = time.perf_counter()
+            jax.block_until_ready(comp(kk))
+            best = min(best, time.perf_counter() - t0)
+        step_ns = best / (B * n) * 1e9
+        floor_ns = (flops / flop_rate + trans / trans_rate) * 1e9
+        rows.append(dict(dtype=args.dtype, batch=B, steps=n, compile_s=compile_s, flops_per_step=flops,
+                         transcendentals_per_step=trans, flop_rate_G=flop_rate / 1e9, tanh_rate_G=trans_rate / 1e9,
+                         sincos_rate_G=sincos_rate / 1e9, floor_ns=floor_ns, measured_ns=step_ns,
+                         measured_over_floor=step_ns / floor_ns))
+        print_table(rows[-1:], list(rows[-1]))
     append_results(args.results, rows, {"bench": "floor", **machine()})
+    print()
     print_table(rows, list(rows[0]))
     print("(per sample-step counts: XLA's cost analysis of the compiled program, whose scan body (one RK4 step, four "
-          "evaluations) it counts once; rates: one core, a 32-deep FMA chain and an 8-deep sin chain on 4M elements)")
+          "evaluations) it counts once, the conditionals' two identical branches included; rates: all cores, one "
+          "JAX device, a 32-deep FMA chain, 8-deep tanh and sincos chains on 4M elements, in pairs of values/s)")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Gradients: reverse mode with and without jax.checkpoint, and forward mode, against one
-forward rollout; time and XLA's temporary memory (from the compiled program's memory
-analysis), for horizons 10^3 ... 10^5; and finite differences with the Numba peer.
+forward rollout of the same whole-trajectory cost (F_err, xi and U_F at every saved sample);
+time and XLA's temporary memory (from the compiled program's memory analysis), for several
+horizons; and finite differences with the Numba peer.
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="example: python benchmarks/gradients.py --horizons 1000 10000 --batch 64")
     ap.add_argument("--model", default="full", choices=("reduced", "full"))
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--horizons", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--horizons", type=int, nargs="+", default=[2000, 20000])
     ap.add_argument("--save-every", type=int, default=100, help="checkpoint interval (steps per saved sample)")
     ap.add_argument("--no-checkpoint-max", type=int, default=20000,
                     help="longest horizon also run without checkpointing (memory grows with the steps)")
@@ -47,7 +48,7 @@ def main(argv=None):
                 def one(lk):
                     r = cfc_jax.simulate(p.replace(k_k=jnp.exp(lk), k_c=k_c), args.model, t_final=n * dt, dt=dt,
                                          save_every=se, check_stability=False, checkpoint=checkpoint)
-                    return jnp.mean(r.F_err**2 + 1e6 * r.xi**2)
+                    return jnp.mean(r.F_err**2 + 1e6 * r.xi**2 + 1e-3 * r.U_F**2)
                 return jnp.sum(jax.vmap(one)(log_kk))
             return rollout_cost
 

@@ -35,9 +35,14 @@ def main(argv=None):
     ap.add_argument("--peers", nargs="*", default=["numpy", "numba", "scipy"])
     ap.add_argument("--peer-max-batch", type=int, default=4096, help="largest batch the NumPy/Numba peers run")
     ap.add_argument("--scipy-batch", type=int, default=8, help="combinations for the per-combination SciPy loop")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="host devices for cfc_jax (use_host_devices): the batch is sharded over them")
     ap.add_argument("--results", default=os.path.join(os.path.dirname(__file__), "results.jsonl"))
     args = ap.parse_args(argv)
 
+    import cfc_jax
+
+    cfc_jax.use_host_devices(args.devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float64 available; float32 runs cast explicitly
@@ -45,7 +50,6 @@ def main(argv=None):
     from _util import append_results, machine, print_table, timed
     from peers import model as pm
 
-    import cfc_jax
 
     p = cfc_jax.paper_params()
     rows = []
@@ -70,6 +74,9 @@ def main(argv=None):
 
             f = jax.jit(jax.vmap(one))
             kk = jnp.asarray(case(B, dtype))
+            if args.devices > 1 and B % args.devices == 0:
+                mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+                kk = jax.device_put(kk, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
             first, best, out = timed(f, kk, block=jax.block_until_ready)
             return first, best, np.asarray(out, dtype=float)
 
@@ -94,8 +101,8 @@ def main(argv=None):
                     first, best, out = jax_final(model, integrator, dtype, B)
                     ref = reference(model, integrator, B)
                     err = _rel(out, ref)
-                    rows.append(dict(impl="cfc_jax", model=model, integrator=integrator, dtype=dtype, batch=B,
-                                     steps=args.steps, compile_s=first - best, run_s=best,
+                    rows.append(dict(impl=f"cfc_jax ({args.devices} dev)", model=model, integrator=integrator,
+                                     dtype=dtype, batch=B, steps=args.steps, compile_s=first - best, run_s=best,
                                      Msps=B * args.steps / best / 1e6, rel_err_vs_f64=err))
                     print_table(rows[-1:], list(rows[-1]))
                     if integrator != "rk4":

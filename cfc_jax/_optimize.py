@@ -17,6 +17,7 @@ Known optimum (tested): for the steady-state window cost of the reduced model,
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -210,6 +211,35 @@ _DEFAULT_OPT = None
 _PROGRAMS: dict = {}
 
 
+def _forward_value_and_grad(loss, x, *args):
+    """``((value, aux), grad)`` of ``loss(x, *args)`` by forward mode (``jax.jacfwd``)."""
+    def f(y):
+        v, aux = loss(y, *args)
+        return v, (v, aux)
+
+    grad, (v, aux) = jax.jacfwd(f, has_aux=True)(x)
+    return (v, aux), grad
+
+
+def _forward_value(loss, x, *args):
+    """``loss(x, *args)[0]`` whose reverse-mode rule is the forward-mode gradient.
+
+    optax's zoom line search differentiates the ``value_fn`` it is given with
+    ``jax.value_and_grad``; through this function that derivative is computed by
+    ``jax.jacfwd`` instead, so that an optimization in forward mode stays in forward mode
+    inside the line search too (tested: no reverse scan in the program)."""
+    @jax.custom_vjp
+    def f(z):
+        return loss(z, *args)[0]
+
+    def f_fwd(z):
+        (v, _), g = _forward_value_and_grad(loss, z, *args)
+        return v, g
+
+    f.defvjp(f_fwd, lambda g, ct: (ct * g,))
+    return f(x)
+
+
 def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost):
     """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
     optimization rerun with other parameter values, scenario values or tracking weights
@@ -220,14 +250,15 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
                      cost=None if isinstance(cost, TrackingCost) else cost)
     if mode == "reverse":
         vg = jax.value_and_grad(loss, has_aux=True)
-    else:
-        def vg(x, *args):
-            def f(y):
-                v, aux = loss(y, *args)
-                return v, (v, aux)
 
-            grad, (v, aux) = jax.jacfwd(f, has_aux=True)(x)
-            return (v, aux), grad
+        def value_fn(y, *args):
+            return loss(y, *args)[0]
+
+    else:
+        vg = functools.partial(_forward_value_and_grad, loss)
+
+        def value_fn(y, *args):
+            return _forward_value(loss, y, *args)
 
     @jax.jit
     def step(x, state, exclude, params, scen, cost, lo, hi):
@@ -236,7 +267,7 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
         with jax.numpy_dtype_promotion("standard"):
             updates, state = opt.update(g, state, x, value=val, grad=g,
-                                        value_fn=lambda y: loss(y, exclude, params, scen, cost)[0])
+                                        value_fn=lambda y: value_fn(y, exclude, params, scen, cost))
         x_new = jnp.clip(optax.apply_updates(x, updates), lo, hi)
         return x_new, state, g, aux
 

@@ -99,10 +99,20 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     dt = jnp.asarray(dt, dtype)
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
 
+    def advance(t, x):
+        return step(f, t, x, dt)
+
+    if checkpoint:
+        # Also per step: the backward pass of a segment then keeps one state per step and
+        # recomputes each step's intermediates just before transposing it, instead of
+        # stacking every intermediate of the segment (full model, B 256, 2000 steps, f64:
+        # reverse mode 19x -> 8.2x a forward rollout, BENCHMARKS.md).
+        advance = jax.checkpoint(advance, prevent_cse=False)
+
     def one_step(carry, _):
         x, bad, t_bad, i, acc = carry
         t = i.astype(dtype) * dt
-        x_new = step(f, t, x, dt)
+        x_new = advance(t, x)
         newly = ~_healthy(x_new) & ~bad
         t_bad = jnp.where(newly, t + dt, t_bad)
         bad = bad | newly
@@ -363,8 +373,9 @@ def simulate(
         Under ``jit``/``vmap``/``grad`` the bound cannot be evaluated: a run that
         diverges is flagged by ``diverged`` instead.
       checkpoint: under reverse-mode differentiation, store one state per saved sample
-        and recompute the steps between (``jax.checkpoint``); memory then grows with the
-        number of saved samples, not of steps. No effect on the forward run.
+        and recompute the steps between (``jax.checkpoint``), and within a segment one state
+        per step, each step's intermediates recomputed as it is transposed; memory then grows
+        with the number of saved samples, not of steps. No effect on the forward run.
 
     With concrete parameters the full model's desired path is also checked against the
     arm's workspace (``check_workspace``), and the saved samples against free memory.

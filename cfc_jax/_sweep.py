@@ -30,16 +30,15 @@ from ._integrators import INTEGRATORS
 from ._io import Progress, check_folder, code_version, write_json, write_npz
 from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, suggest
 from ._rollout import (
+    DIVERGENCE_LIMIT,
     MAX_STEPS,
     SETTLED_WINDOW,
     auto_dt,
     check_memory,
     check_workspace,
-    integrate,
     plan_steps,
     seconds,
     settle_bands,
-    signals,
 )
 from ._stability import max_stable_dt
 
@@ -72,6 +71,10 @@ CLOSED_FORM_UNITS = {
 }
 SETTLING_BAND = 0.02
 LANES = 16
+# Combinations per tile: each device runs its share of a chunk as a loop over tiles, each
+# tile's whole scan at once, so that the tile's states and accumulators stay in the core's
+# cache (BENCHMARKS.md: the reduced sweep at 65536 combinations).
+TILE = 2048
 
 
 class _Acc(NamedTuple):
@@ -90,44 +93,96 @@ class _Acc(NamedTuple):
     n_win_contact: Any  # of which in contact
 
 
-def _monitor(t_window: float):
-    def init(p, sig):
-        z = jnp.zeros_like(sig["xi"])
-        return _Acc(z, z, z, z, z, z + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, z, z)
+def _acc_init(sig) -> _Acc:
+    z = jnp.zeros_like(sig["xi"])
+    # what depends on c_tau and time only starts (and, for most grids, stays) unbatched
+    u = jnp.zeros_like(sig["c_tau"])
+    return _Acc(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z)
 
-    def update(p, t, sig, acc: _Acc) -> _Acc:
-        m = in_defect(p, sig["c_tau"])
-        mf = m.astype(acc.n_def.dtype)
-        xi, F = sig["xi"], sig["F_en"]
-        w = t >= t_window
-        wf = w.astype(mf.dtype)
-        return _Acc(
-            n_def=acc.n_def + mf,
-            n_free=acc.n_free + mf * (~sig["in_contact"]).astype(mf.dtype),
-            sum_F2=acc.sum_F2 + mf * sig["F_err"] ** 2,
-            xi_ext=jnp.where(m & (jnp.abs(xi) > jnp.abs(acc.xi_ext)), xi, acc.xi_ext),
-            xi_dot_max=jnp.maximum(acc.xi_dot_max, mf * jnp.abs(sig["xi_dot"])),
-            t_enter=jnp.where(m & jnp.isinf(acc.t_enter), t, acc.t_enter),
-            F_lo=jnp.where(w, jnp.minimum(acc.F_lo, F), acc.F_lo),
-            F_hi=jnp.where(w, jnp.maximum(acc.F_hi, F), acc.F_hi),
-            xi_lo=jnp.where(w, jnp.minimum(acc.xi_lo, xi), acc.xi_lo),
-            xi_hi=jnp.where(w, jnp.maximum(acc.xi_hi, xi), acc.xi_hi),
-            n_win=acc.n_win + wf,
-            n_win_contact=acc.n_win_contact + wf * sig["in_contact"].astype(mf.dtype),
-        )
 
-    return init, update
+def _acc_update(p, t, sig, acc: _Acc, t_window) -> _Acc:
+    # Masks that depend on time or on c_tau only stay unbatched under vmap when the grid
+    # leaves the tangential loop alone (k_e, k_k, h, k_c, ...): one evaluation per step
+    # for the whole batch.
+    m = in_defect(p, sig["c_tau"])
+    mf = m.astype(acc.n_def.dtype)
+    xi, F = sig["xi"], sig["F_en"]
+    w = t >= t_window
+    wf = w.astype(mf.dtype)
+    return _Acc(
+        n_def=acc.n_def + mf,
+        n_free=acc.n_free + mf * (~sig["in_contact"]).astype(mf.dtype),
+        sum_F2=acc.sum_F2 + mf * sig["F_err"] ** 2,
+        xi_ext=jnp.where(m & (jnp.abs(xi) > jnp.abs(acc.xi_ext)), xi, acc.xi_ext),
+        xi_dot_max=jnp.maximum(acc.xi_dot_max, mf * jnp.abs(sig["xi_dot"])),
+        t_enter=jnp.where(m & jnp.isinf(acc.t_enter), t, acc.t_enter),
+        F_lo=jnp.where(w, jnp.minimum(acc.F_lo, F), acc.F_lo),
+        F_hi=jnp.where(w, jnp.maximum(acc.F_hi, F), acc.F_hi),
+        xi_lo=jnp.where(w, jnp.minimum(acc.xi_lo, xi), acc.xi_lo),
+        xi_hi=jnp.where(w, jnp.maximum(acc.xi_hi, xi), acc.xi_hi),
+        n_win=acc.n_win + wf,
+        n_win_contact=acc.n_win_contact + wf * sig["in_contact"].astype(mf.dtype),
+    )
+
+
+def _healthy(x) -> jax.Array:
+    ok = [jnp.isfinite(v) & (jnp.abs(v) < DIVERGENCE_LIMIT) for v in jax.tree_util.tree_leaves(x)]
+    out = ok[0]
+    for v in ok[1:]:
+        out = out & v
+    return out
+
+
+def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int):
+    """One run reduced on the fly: the accumulators of every step's signals, ``xi`` at the
+    saved times, the divergence flag and time.
+
+    The signals of step ``i`` are those of RK4's first stage, ``f(t_i, x_i)``, which the
+    step evaluates anyway; the last sample (``t_n``) takes one evaluation more. So the
+    metrics read every step ``t_0 .. t_n`` at no extra right-hand side. A diverged run is
+    not restarted (nothing differentiates a sweep): its metrics are set to NaN at the end,
+    and no per-step select keeps the states that need no batching (the tangential loop)
+    from staying unbatched.
+    """
+    rhs = _closed_loop.MODELS[model]
+    step = INTEGRATORS[integrator]
+    x0 = _closed_loop.initial_state(p, model)
+    dtype = jnp.result_type(float)
+    dt = jnp.asarray(dt, dtype)
+    horizon = n_seg * save_every * dt
+    t_window = (1.0 - SETTLED_WINDOW) * horizon - 0.5 * dt
+    f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
+
+    def one_step(carry, k):
+        x, acc, bad, t_bad, xi_first, i = carry
+        t = i.astype(dtype) * dt
+        dx, sig = rhs(p, t, x)
+        acc = _acc_update(p, t, sig, acc, t_window)
+        xi_first = jnp.where(k == 0, sig["xi"], xi_first)  # xi at the segment's first step: a saved sample
+        x_new = step(f, t, x, dt, k1=dx)
+        newly = ~_healthy(x_new) & ~bad
+        t_bad = jnp.where(newly, t + dt, t_bad)
+        return (x_new, acc, bad | newly, t_bad, xi_first, i + 1), None
+
+    def segment(carry, _):
+        carry, _ = jax.lax.scan(one_step, carry, jnp.arange(save_every))
+        return carry, carry[4]
+
+    sig0 = rhs(p, jnp.zeros((), dtype), x0)[1]
+    init = (x0, _acc_init(sig0), jnp.array(False), jnp.array(jnp.inf, dtype), sig0["xi"],
+            jnp.array(0, jnp.int32))
+    (x_end, acc, bad, t_bad, _, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
+    sig_end = rhs(p, horizon, x_end)[1]
+    acc = _acc_update(p, horizon, sig_end, acc, t_window)
+    xi = jnp.concatenate([xi_saved, sig_end["xi"][None]])
+    ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
+    return ts, xi, sig_end, acc, bad, t_bad
 
 
 def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> dict:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
-    horizon = n_seg * save_every * dt
-    ts, xs, bad_at, bad, t_bad, acc = integrate(
-        p, model=model, integrator=integrator, dt=dt, n_seg=n_seg, save_every=save_every,
-        monitor=_monitor((1.0 - SETTLED_WINDOW) * horizon - 0.5 * dt),
-    )
-    sig = signals(p, model, ts, xs, bad_at)
-    xi = sig["xi"]
+    ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
+                                                 save_every=save_every)
     xi_end = xi[-1]
     # settling: from entering the defect until xi stays within 2 % of its total change
     i_enter = jnp.searchsorted(ts, acc.t_enter)
@@ -154,8 +209,8 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
 
     return dict(
         xi_ss=ok(xi_end),
-        F_err_ss=ok(sig["F_err"][-1]),
-        F_en_ss=ok(sig["F_en"][-1]),
+        F_err_ss=ok(sig["F_err"]),
+        F_en_ss=ok(sig["F_en"]),
         xi_max=ok_def(acc.xi_ext),
         xi_dot_max=ok_def(acc.xi_dot_max),
         F_err_rms=ok_def(jnp.sqrt(acc.sum_F2 / n_def)),
@@ -365,14 +420,13 @@ def sweep(
     # scalar remainder loop rounds differently), so chunked, unchunked and resumed
     # sweeps on any number of devices agree bit for bit.
     chunk = LANES * math.ceil(chunk / LANES)
-    batch = n_dev * LANES * math.ceil(chunk / (n_dev * LANES))
+    batch, tile = _tiling(chunk, n_dev)
     n_chunks = math.ceil(total / chunk)
     dtype = str(jnp.result_type(float))
     itemsize = jnp.zeros((), float).dtype.itemsize
-    state_dim = len(_closed_loop.initial_state(params, model))
-    # saved states and their signals, twice over for XLA's temporaries
-    check_memory(2.0 * batch * (n_seg + 1) * (state_dim + 16) * itemsize + 24.0 * total * itemsize,
-                 f"a chunk of {batch:,} runs x {n_seg + 1} saved samples", "give a smaller chunk_size or n_save")
+    # the saved xi of the tiles in flight (one per device) and their temporaries; the results
+    check_memory(4.0 * n_dev * tile * (n_seg + 1) * itemsize + 24.0 * total * itemsize,
+                 f"{n_dev} tile(s) of {tile:,} runs x {n_seg + 1} saved samples", "give a smaller chunk_size or n_save")
 
     code = code_version()
     identity = dict(
@@ -395,8 +449,8 @@ def sweep(
     # flat combination table, then one compiled program for all chunks
     mesh_idx = np.indices(shape).reshape(len(shape), -1)
     columns_all = {k: axes[k][mesh_idx[i]] for i, k in enumerate(axes)}
-    batched_fn = _compiled_metrics(params, tuple(axes), model=model, integrator=integrator, dt=dt, n_seg=n_seg,
-                                   save_every=save_every)
+    batched_fn = _compiled_metrics(params, tuple(axes), tuple(devices), tile, model=model, integrator=integrator,
+                                   dt=dt, n_seg=n_seg, save_every=save_every)
     sharding = None
     if n_dev > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
@@ -467,13 +521,26 @@ def _read_chunk(path: str, ident_sha: str, n: int, index: int) -> dict:
 _COMPILED: dict = {}
 
 
-def _compiled_metrics(params: Params, swept: tuple, **static):
-    """``jit(vmap(rollout_metrics))`` over the swept columns, with every fixed field baked
-    in as a constant. XLA folds constants through the step (measured here: the reduced
+def _tiling(chunk: int, n_dev: int, tile: int = TILE) -> tuple[int, int]:
+    """``(batch, tile)``: a compiled batch of ``n_dev`` equal shares, each a whole number of
+    tiles of a multiple of ``LANES`` combinations."""
+    share = LANES * math.ceil(chunk / (n_dev * LANES))
+    tile = min(tile, share)
+    share = tile * math.ceil(share / tile)
+    return n_dev * share, tile
+
+
+def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, **static):
+    """``jit`` of the metrics of a batch of swept columns, with every fixed field baked in
+    as a constant. XLA folds constants through the step (measured here: the reduced
     model's scan runs 2.9x, the full model's 1.7x faster than with the fixed fields as
-    runtime scalars), so a sweep compiles once per set of fixed values and reuses it."""
+    runtime scalars), so a sweep compiles once per set of fixed values and reuses it.
+
+    Each device takes an equal share of the batch (``shard_map``, no communication) and
+    runs it as ``lax.map`` over tiles of ``tile`` combinations, each a ``vmap`` of
+    ``rollout_metrics``."""
     fixed = tuple((k, float(getattr(params, k))) for k in ARRAY_FIELDS if k not in swept)
-    key = (params.profile, fixed, swept, tuple(sorted(static.items())))
+    key = (params.profile, fixed, swept, devices, tile, tuple(sorted(static.items())))
     if key not in _COMPILED:
         consts = {k: getattr(params, k) for k in ARRAY_FIELDS if k not in swept}
 
@@ -481,9 +548,21 @@ def _compiled_metrics(params: Params, swept: tuple, **static):
             p = _unflatten(params.profile, [cols[k] if k in cols else consts[k] for k in ARRAY_FIELDS])
             return rollout_metrics(p, **static)
 
+        def local(cols):
+            n = next(iter(cols.values())).shape[0]
+            tiles = {k: v.reshape(n // tile, tile) for k, v in cols.items()}
+            out = jax.lax.map(jax.vmap(one), tiles)
+            return {k: v.reshape(n) for k, v in out.items()}
+
+        if len(devices) > 1:
+            mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+            spec = jax.sharding.PartitionSpec("batch")
+            # no collectives inside; check_vma=False lets the scan carry mix per-device and
+            # replicated values (the tangential loop stays unbatched)
+            local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
         if len(_COMPILED) >= 8:
             _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[key] = jax.jit(jax.vmap(one))
+        _COMPILED[key] = jax.jit(local)
     return _COMPILED[key]
 
 

@@ -1,6 +1,7 @@
 """Gain optimization: known optima, grid search, robust scenarios (divergence: test_hardening.py)."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -89,3 +90,32 @@ def test_forward_mode_gradient_equals_reverse():
     a = cfc_jax.optimize_gains(p, cost, mode="reverse", **kw)
     b = cfc_jax.optimize_gains(p, cost, mode="forward", **kw)
     assert a.grad_norm == pytest.approx(b.grad_norm, rel=1e-9)
+
+
+def _scans(jaxpr):
+    # every scan equation in a jaxpr and the jaxprs nested in it
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            yield eqn
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from _scans(sub)
+
+
+def test_forward_mode_line_search_stays_in_forward_mode():
+    # optax's zoom line search takes jax.value_and_grad of its value_fn: in forward mode the
+    # value_fn handed to it must give the same gradient without any reverse (transposed) scan
+    from cfc_jax._optimize import _forward_value, make_loss
+
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.004, eps_contact=1e-4)
+    cost = cfc_jax.tracking_cost(1.0, 1e6)
+    loss = make_loss(("k_k", "k_c"), "reduced", 0.2, 1e-3, 10, "mean", 0.9, cost=cost)
+    args = (jnp.zeros((1,), bool), p, {}, None)
+    x = jnp.log(jnp.array([float(p.k_k), float(p.k_c)]))
+    fwd = jax.value_and_grad(lambda y: _forward_value(loss, y, *args))
+    rev = jax.value_and_grad(lambda y: loss(y, *args)[0])
+    (v1, g1), (v2, g2) = fwd(x), rev(x)
+    assert float(v1) == pytest.approx(float(v2), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-8)
+    rev_scans = [e for e in _scans(jax.make_jaxpr(rev)(x).jaxpr) if e.params["reverse"]]
+    fwd_scans = [e for e in _scans(jax.make_jaxpr(fwd)(x).jaxpr) if e.params["reverse"]]
+    assert rev_scans and not fwd_scans

@@ -76,17 +76,15 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
-def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int, monitor=None,
+def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int,
               checkpoint: bool = True):
-    """The scan shared by ``simulate`` and ``sweep`` (unbatched, not jitted).
+    """The scan of ``simulate`` (unbatched, not jitted; ``sweep`` has its own, which folds
+    every step into metrics instead of keeping states).
 
     Runs ``n_seg * save_every`` steps of size ``dt`` (a number or a traced scalar) and
-    keeps the state every ``save_every`` steps. ``monitor = (init, update)``, if given,
-    folds every step's signals into an accumulator: ``update(p, t, signals, acc) -> acc``
-    (skipped once diverged), so peaks and integrals are exact at every step without
-    storing every step.
+    keeps the state every ``save_every`` steps.
 
-    Returns ``(ts, xs, bad_at, diverged, t_diverged, acc)``. ``xs`` holds finite states
+    Returns ``(ts, xs, bad_at, diverged, t_diverged)``. ``xs`` holds finite states
     only: from the divergence on, a run restarts from ``x0`` internally, and ``bad_at``
     ``(T,)`` marks those samples; callers mask what they report with it. Keeping the
     states finite is what keeps gradients finite: a NaN state would put ``0 * NaN``
@@ -110,7 +108,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
         advance = jax.checkpoint(advance, prevent_cse=False)
 
     def one_step(carry, _):
-        x, bad, t_bad, i, acc = carry
+        x, bad, t_bad, i = carry
         t = i.astype(dtype) * dt
         x_new = advance(t, x)
         newly = ~_healthy(x_new) & ~bad
@@ -119,10 +117,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
         # A diverged sample restarts from x0 internally (its outputs are masked to NaN),
         # so no inf/NaN arithmetic reaches its neighbours' gradients or its own.
         x_new = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), x0, x_new)
-        if monitor is not None:
-            new_acc = monitor[1](p, t + dt, rhs(p, t + dt, x_new)[1], acc)
-            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), acc, new_acc)
-        return (x_new, bad, t_bad, i + 1, acc), None
+        return (x_new, bad, t_bad, i + 1), None
 
     def segment(carry, _):
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every)
@@ -130,13 +125,12 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
 
     if checkpoint:
         segment = jax.checkpoint(segment)
-    acc0 = None if monitor is None else monitor[0](p, rhs(p, jnp.zeros((), dtype), x0)[1])
-    init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32), acc0)
-    (_, bad, t_bad, _, acc), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)
+    init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32))
+    (_, bad, t_bad, _), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
     bad_at = jnp.concatenate([jnp.zeros((1,), bool), bad_at])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
-    return ts, xs, bad_at, bad, t_bad, acc
+    return ts, xs, bad_at, bad, t_bad
 
 
 def signals(p: Params, model: str, ts, xs, bad_at=None) -> dict:
@@ -159,7 +153,7 @@ def _run(p: Params, dt, *, model: str, integrator: str, n_seg: int, save_every: 
          checkpoint: bool = True) -> Rollout:
     # dt is traced: a new step size reuses the compiled program (only the step count,
     # which sets the scan length, is static).
-    ts, xs, bad_at, bad, t_bad, _ = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
+    ts, xs, bad_at, bad, t_bad = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
                                               save_every=save_every, checkpoint=checkpoint)
     return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs, bad_at))
 

@@ -30,9 +30,9 @@ from ._integrators import INTEGRATORS
 from ._io import Progress, check_folder, code_version, write_json, write_npz
 from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, suggest
 from ._rollout import (
-    DIVERGENCE_LIMIT,
     MAX_STEPS,
     SETTLED_WINDOW,
+    _healthy,
     auto_dt,
     check_memory,
     check_workspace,
@@ -123,14 +123,6 @@ def _acc_update(p, t, sig, acc: _Acc, t_window) -> _Acc:
         n_win=acc.n_win + wf,
         n_win_contact=acc.n_win_contact + wf * sig["in_contact"].astype(mf.dtype),
     )
-
-
-def _healthy(x) -> jax.Array:
-    ok = [jnp.isfinite(v) & (jnp.abs(v) < DIVERGENCE_LIMIT) for v in jax.tree_util.tree_leaves(x)]
-    out = ok[0]
-    for v in ok[1:]:
-        out = out & v
-    return out
 
 
 def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int):

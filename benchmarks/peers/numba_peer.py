@@ -32,6 +32,12 @@ def _compile(dtype):
                 Pm[b, 19], Pm[b, 20], Pm[b, 21], Pm[b, 22], Pm[b, 23], Pm[b, 24], Pm[b, 25])
 
     @numba.njit(fastmath=True)
+    def stages(tab, i):
+        # the desired motion at t_i, t_i + dt/2 and t_i + dt (RK4's three stage times)
+        return (tab[2 * i, 0], tab[2 * i, 1], tab[2 * i, 2], tab[2 * i + 1, 0], tab[2 * i + 1, 1],
+                tab[2 * i + 1, 2], tab[2 * i + 2, 0], tab[2 * i + 2, 1], tab[2 * i + 2, 2])
+
+    @numba.njit(fastmath=True)
     def table(P0, dt, n_steps):
         # (pos_d, vel_d, acc_d) at t_i, t_i + dt/2 for every step, and at t_n: time only
         tab = np.empty((2 * n_steps + 1, 3), dtype=P0.dtype)
@@ -56,9 +62,7 @@ def _compile(dtype):
             P = row(Pm, b)
             x0, x1, x2, x3, x4, x5 = X[b, 0], X[b, 1], X[b, 2], X[b, 3], X[b, 4], X[b, 5]
             for i in range(n_steps):
-                p0, v0, a0_ = tab[2 * i, 0], tab[2 * i, 1], tab[2 * i, 2]
-                ph, vh, ah = tab[2 * i + 1, 0], tab[2 * i + 1, 1], tab[2 * i + 1, 2]
-                p1, v1, a1_ = tab[2 * i + 2, 0], tab[2 * i + 2, 1], tab[2 * i + 2, 2]
+                p0, v0, a0_, ph, vh, ah, p1, v1, a1_ = stages(tab, i)
                 a0, a1, a2, a3, a4, a5 = full(x0, x1, x2, x3, x4, x5, p0, v0, a0_, P)
                 b0, b1, b2, b3, b4, b5 = full(x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3,
                                               x4 + h2 * a4, x5 + h2 * a5, ph, vh, ah, P)
@@ -85,9 +89,7 @@ def _compile(dtype):
             P = row(Pm, b)
             x0, x1, x2 = X[b, 0], X[b, 1], X[b, 2]
             for i in range(n_steps):
-                p0, v0, a0_ = tab[2 * i, 0], tab[2 * i, 1], tab[2 * i, 2]
-                ph, vh, ah = tab[2 * i + 1, 0], tab[2 * i + 1, 1], tab[2 * i + 1, 2]
-                p1, v1, a1_ = tab[2 * i + 2, 0], tab[2 * i + 2, 1], tab[2 * i + 2, 2]
+                p0, v0, a0_, ph, vh, ah, p1, v1, a1_ = stages(tab, i)
                 a0, a1, a2 = red(x0, x1, x2, p0, v0, a0_, P)
                 b0, b1, b2 = red(x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, ph, vh, ah, P)
                 c0, c1, c2 = red(x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, ph, vh, ah, P)

@@ -208,6 +208,9 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
 
 
 _DEFAULT_OPT = None
+# ``mode="auto"``: forward mode up to this many gains (measured faster than reverse for 2 and
+# 4 gains on both models, BENCHMARKS.md)
+FORWARD_MAX_GAINS = 4
 _PROGRAMS: dict = {}
 
 
@@ -389,7 +392,7 @@ def optimize_gains(
     save_every: int = 10,
     aggregate: str = "mean",
     cvar_alpha: float = 0.25,
-    mode: str = "reverse",
+    mode: str = "auto",
     progress: bool | None = None,
     callback: Callable[[int, float, dict], Any] | None = None,
     checkpoint: str | None = None,
@@ -419,8 +422,12 @@ def optimize_gains(
         L-BFGS; ``adam_optimizer(steps)`` for rough losses).
       bounds: ``{gain: (lo, hi)}`` with ``0 < lo <= hi``; after each update the log-gain
         is clipped into range.
-      mode: ``"reverse"`` (``jax.value_and_grad``) or ``"forward"`` (``jax.jacfwd``,
-        cheaper in memory for a few gains).
+      mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the
+        line search then runs in forward mode too), or ``"auto"`` (default): forward for up
+        to ``FORWARD_MAX_GAINS`` gains, reverse beyond. Measured (B 256 scenarios, 2000
+        steps, f64, 2 or 4 gains): forward mode costs 5.3x / 6.7x a rollout on the full
+        model against 9.0x / 8.3x for reverse, 2.0x / 2.1x against 3.7x on the reduced one
+        (BENCHMARKS.md). ``info["mode"]`` records the mode used.
       progress: print loss and gains per step on a terminal (default: if stderr is one).
       callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
         the step started from, ``gains`` after its update.
@@ -439,7 +446,9 @@ def optimize_gains(
     if not gains or len(set(gains)) != len(gains):
         raise ValueError(f"gains must name distinct fields, got {gains}.")
     check_choice("model", model, MODELS)
-    check_choice("mode", mode, ("reverse", "forward"))
+    check_choice("mode", mode, ("auto", "reverse", "forward"))
+    if mode == "auto":
+        mode = "forward" if len(gains) <= FORWARD_MAX_GAINS else "reverse"
     check_choice("aggregate", aggregate, AGGREGATES)
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be a whole number >= 0, got {steps!r}.")

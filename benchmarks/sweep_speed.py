@@ -62,10 +62,14 @@ def main(argv=None):
         t0 = time.perf_counter()
         res = cfc_jax.sweep(p, grid, **kw)
         first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        res = cfc_jax.sweep(p, grid, **kw)
-        run = time.perf_counter() - t0
-        row = dict(impl="cfc_jax.sweep", combinations=N, steps=steps, devices=args.devices, compile_s=first - run,
+        if N * steps > 5e9:  # the big case runs once: its wall time includes the compile (a few s)
+            run = first
+        else:
+            t0 = time.perf_counter()
+            res = cfc_jax.sweep(p, grid, **kw)
+            run = time.perf_counter() - t0
+        row = dict(impl="cfc_jax.sweep", combinations=N, steps=steps, devices=args.devices,
+                   compile_s=first - run if run != first else None,
                    run_s=run, Msps=N * steps / run / 1e6, n_chunks=res.info["n_chunks"])
         rows.append(row)
         print_table(rows[-1:], list(row))

@@ -103,26 +103,33 @@ def _acc_init(sig) -> _Acc:
 def _acc_update(p, t, sig, acc: _Acc, t_window) -> _Acc:
     # Masks that depend on time or on c_tau only stay unbatched under vmap when the grid
     # leaves the tangential loop alone (k_e, k_k, h, k_c, ...): one evaluation per step
-    # for the whole batch.
+    # for the whole batch, and then a real branch: the defect's accumulators are skipped
+    # before the defect, the window's before the last 10 % (under a batched mask the
+    # conditionals become selects, with the same results).
     m = in_defect(p, sig["c_tau"])
-    mf = m.astype(acc.n_def.dtype)
-    xi, F = sig["xi"], sig["F_en"]
     w = t >= t_window
-    wf = w.astype(mf.dtype)
-    return _Acc(
-        n_def=acc.n_def + mf,
-        n_free=acc.n_free + mf * (~sig["in_contact"]).astype(mf.dtype),
-        sum_F2=acc.sum_F2 + mf * sig["F_err"] ** 2,
-        xi_ext=jnp.where(m & (jnp.abs(xi) > jnp.abs(acc.xi_ext)), xi, acc.xi_ext),
-        xi_dot_max=jnp.maximum(acc.xi_dot_max, mf * jnp.abs(sig["xi_dot"])),
-        t_enter=jnp.where(m & jnp.isinf(acc.t_enter), t, acc.t_enter),
-        F_lo=jnp.where(w, jnp.minimum(acc.F_lo, F), acc.F_lo),
-        F_hi=jnp.where(w, jnp.maximum(acc.F_hi, F), acc.F_hi),
-        xi_lo=jnp.where(w, jnp.minimum(acc.xi_lo, xi), acc.xi_lo),
-        xi_hi=jnp.where(w, jnp.maximum(acc.xi_hi, xi), acc.xi_hi),
-        n_win=acc.n_win + wf,
-        n_win_contact=acc.n_win_contact + wf * sig["in_contact"].astype(mf.dtype),
-    )
+    xi, F, F_err, xi_dot, contact = sig["xi"], sig["F_en"], sig["F_err"], sig["xi_dot"], sig["in_contact"]
+    dtype = acc.n_def.dtype
+
+    def defect(acc):
+        return acc._replace(
+            n_def=acc.n_def + 1.0,
+            n_free=acc.n_free + (~contact).astype(dtype),
+            sum_F2=acc.sum_F2 + F_err**2,
+            xi_ext=jnp.where(jnp.abs(xi) > jnp.abs(acc.xi_ext), xi, acc.xi_ext),
+            xi_dot_max=jnp.maximum(acc.xi_dot_max, jnp.abs(xi_dot)),
+            t_enter=jnp.where(jnp.isinf(acc.t_enter), t, acc.t_enter),
+        )
+
+    def window(acc):
+        return acc._replace(
+            F_lo=jnp.minimum(acc.F_lo, F), F_hi=jnp.maximum(acc.F_hi, F),
+            xi_lo=jnp.minimum(acc.xi_lo, xi), xi_hi=jnp.maximum(acc.xi_hi, xi),
+            n_win=acc.n_win + 1.0, n_win_contact=acc.n_win_contact + contact.astype(dtype),
+        )
+
+    acc = jax.lax.cond(m, defect, lambda a: a, acc)
+    return jax.lax.cond(w, window, lambda a: a, acc)
 
 
 def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int):

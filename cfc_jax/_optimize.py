@@ -643,7 +643,9 @@ def pareto_front(
     optimization) with ``tracking_cost(1, ratio, t_start=..., t_end=...)``.
 
     Returns the optimized gains per ratio and the (force error, position error) pairs
-    they give: the simulated counterpart of Fig 7's trade-off.
+    they give: the simulated counterpart of Fig 7's trade-off. Gradients (line search
+    included) in forward mode for up to ``FORWARD_MAX_GAINS`` gains, as ``optimize_gains``'
+    ``mode="auto"``.
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
@@ -670,10 +672,20 @@ def pareto_front(
         r = run_one(log_g)
         return jnp.where(r.diverged, jnp.inf, tracking_cost(1.0, ratio, t_start=t_start, t_end=t_end)(r))
 
+    def loss_aux(log_g, ratio):
+        return loss(log_g, ratio), None
+
+    forward = len(gains) <= FORWARD_MAX_GAINS  # as optimize_gains' mode="auto"
+
     def step(x, state, ratio):
-        val, g = jax.value_and_grad(loss)(x, ratio)
+        if forward:
+            (val, _), g = _forward_value_and_grad(loss_aux, x, ratio)
+            value_fn = lambda y: _forward_value(loss_aux, y, ratio)  # noqa: E731
+        else:
+            val, g = jax.value_and_grad(loss)(x, ratio)
+            value_fn = lambda y: loss(y, ratio)  # noqa: E731
         with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=lambda y: loss(y, ratio))
+            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
         return optax.apply_updates(x, updates), state, val
 
     batched = jax.jit(jax.vmap(step))

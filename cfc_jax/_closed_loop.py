@@ -177,6 +177,9 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
 
 
 MODELS = {"reduced": reduced, "full": full}
+# Whether RK4 runs its stages as a scan (the right-hand side compiled once; see ``rk4``):
+# measured faster to compile and to run for the full model, slower to run for the reduced one.
+SCAN_STAGES = {"reduced": False, "full": True}
 
 
 def initial_state(p: Params, model: str):

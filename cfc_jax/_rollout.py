@@ -98,7 +98,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
 
     def advance(t, x):
-        return step(f, t, x, dt)
+        return step(f, t, x, dt, scan_stages=_closed_loop.SCAN_STAGES[model])
 
     if checkpoint:
         # Also per step: the backward pass of a segment then keeps one state per step and

@@ -158,7 +158,7 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
         dx, sig = rhs(p, t, x)
         acc = _acc_update(p, t, sig, acc, t_window)
         xi_first = jnp.where(k == 0, sig["xi"], xi_first)  # xi at the segment's first step: a saved sample
-        x_new = step(f, t, x, dt, k1=dx)
+        x_new = step(f, t, x, dt, k1=dx, scan_stages=_closed_loop.SCAN_STAGES[model])
         newly = ~_healthy(x_new) & ~bad
         t_bad = jnp.where(newly, t + dt, t_bad)
         return (x_new, acc, bad | newly, t_bad, xi_first, i + 1), None

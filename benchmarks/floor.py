@@ -1,7 +1,7 @@
 """The arithmetic floor of one step: XLA's own count of flops and transcendentals in the
 compiled full-model step, against this CPU's measured throughput for each.
 
-floor [ns per sample-step] = flops / (measured flop rate) + transcendentals / (measured rate),
+floor [ns per sample-step] = flops / (flop rate) + transcendentals / (their rate),
 the rates measured on this machine with every core busy (a 32-deep FMA chain and a chain of
 jnp.tanh, the transcendental left in the step, on 4M elements); compared with the measured
 step at several batches, with the compile time of each program.
@@ -30,21 +30,60 @@ def _rate(f, x, n_ops_per_elem, repeats=5):
     return x.size * n_ops_per_elem / best
 
 
+def machine_fma_rate(dtype: str) -> float | None:
+    """Multiply-adds per second of this CPU, every core, outside XLA: a Numba kernel of 64
+    independent chains per thread (vectorized by LLVM), 2 flops per multiply-add. ``None``
+    without Numba."""
+    try:
+        import numba
+        import numpy as np
+    except ImportError:
+        return None
+    c = np.dtype(dtype).type
+
+    @numba.njit(fastmath=True, parallel=True)
+    def peak(reps, nt):
+        tot = np.zeros(nt, dtype=c)
+        for t in numba.prange(nt):
+            v = np.empty(64, dtype=c)
+            for i in range(64):
+                v[i] = c(0.5) + c(i) * c(1e-3)
+            for _ in range(reps):
+                for i in range(64):
+                    v[i] = v[i] * c(0.999999) + c(1e-7)
+            tot[t] = v.sum()
+        return tot
+
+    nt = numba.config.NUMBA_NUM_THREADS
+    peak(10, nt)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        peak(5_000_000, nt)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * 64 * 5_000_000 * nt / best
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="example: python benchmarks/floor.py --dtype float32")
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--batches", type=int, nargs="+", default=[4096, 65536, 1 << 20])
     ap.add_argument("--sample-steps", type=float, default=2e7, help="work per timed run (steps = this / batch)")
+    ap.add_argument("--devices", type=int, default=2, help="host devices the timed batch is sharded over")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
+    import cfc_jax
+
+    cfc_jax.use_host_devices(args.devices)
     import jax
 
     jax.config.update("jax_enable_x64", args.dtype == "float64")
     import jax.numpy as jnp
+    import numpy as np
     from _util import append_results, machine, print_table
 
-    import cfc_jax
+    from cfc_jax._closed_loop import SCAN_STAGES
 
     p = cfc_jax.paper_params()
     x = jnp.linspace(0.1, 1.0, 1 << 22).astype(args.dtype)
@@ -68,21 +107,38 @@ def main(argv=None):
     flop_rate = _rate(jax.jit(fma_chain), x, 64)
     trans_rate = _rate(jax.jit(tanh_chain), x, 8)
     sincos_rate = _rate(jax.jit(sincos_chain), x, 8)
+    peak_rate = machine_fma_rate(args.dtype)
+    sharding = None
+    if args.devices > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
     rows = []
     for B in args.batches:
         n = int(min(1000, max(10, args.sample_steps // B)))
         run = jax.jit(jax.vmap(lambda k: cfc_jax.simulate(p.replace(k_k=k), "full", t_final=n * 1e-4, dt=1e-4,
                                                           save_every=n, check_stability=False).q[-1]))
         kk = jnp.linspace(1000.0, 30000.0, B).astype(args.dtype)
+        if sharding is not None:
+            kk = jax.device_put(kk, sharding)
         t0 = time.perf_counter()
         comp = run.lower(kk).compile()
         compile_s = time.perf_counter() - t0
-        cost = comp.cost_analysis()
+        # XLA's cost analysis counts a loop's body once, not times its trip count: for one RK4
+        # step of the whole batch, count the same program with the stages written out (the
+        # library runs them as a loop, cfc_jax._closed_loop.SCAN_STAGES); time the real one
+        SCAN_STAGES["full"] = False
+        jax.clear_caches()  # simulate's traces are cached by its arguments, not by this switch
+        try:
+            counted = jax.jit(jax.vmap(lambda k: cfc_jax.simulate(
+                p.replace(k_k=k), "full", t_final=n * 1e-4, dt=1e-4, save_every=n, check_stability=False).q[-1]))
+            cost = counted.lower(kk).compile().cost_analysis()
+        finally:
+            SCAN_STAGES["full"] = True
+            jax.clear_caches()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        # XLA's cost analysis counts a while loop's body once, not times its trip count: the
-        # totals are one RK4 step of the whole batch (plus the set-up outside the loop)
-        flops = float(cost.get("flops", 0.0)) / B
-        trans = float(cost.get("transcendentals", 0.0)) / B
+        # per device: the program it counts is one device's share of the batch
+        flops = float(cost.get("flops", 0.0)) / (B / args.devices)
+        trans = float(cost.get("transcendentals", 0.0)) / (B / args.devices)
         jax.block_until_ready(comp(kk))
         best = float("inf")
         for _ in range(2):
@@ -91,17 +147,22 @@ def main(argv=None):
             best = min(best, time.perf_counter() - t0)
         step_ns = best / (B * n) * 1e9
         floor_ns = (flops / flop_rate + trans / trans_rate) * 1e9
-        rows.append(dict(dtype=args.dtype, batch=B, steps=n, compile_s=compile_s, flops_per_step=flops,
-                         transcendentals_per_step=trans, flop_rate_G=flop_rate / 1e9, tanh_rate_G=trans_rate / 1e9,
-                         sincos_rate_G=sincos_rate / 1e9, floor_ns=floor_ns, measured_ns=step_ns,
-                         measured_over_floor=step_ns / floor_ns))
+        machine_ns = None if peak_rate is None else (flops / peak_rate + trans / trans_rate) * 1e9
+        rows.append(dict(dtype=args.dtype, batch=B, steps=n, devices=args.devices, compile_s=compile_s,
+                         flops_per_step=flops, transcendentals_per_step=trans, xla_flop_rate_G=flop_rate / 1e9,
+                         machine_flop_rate_G=None if peak_rate is None else peak_rate / 1e9,
+                         tanh_rate_G=trans_rate / 1e9, sincos_rate_G=sincos_rate / 1e9, xla_floor_ns=floor_ns,
+                         machine_floor_ns=machine_ns, measured_ns=step_ns, over_xla_floor=step_ns / floor_ns,
+                         over_machine_floor=None if machine_ns is None else step_ns / machine_ns))
         print_table(rows[-1:], list(rows[-1]))
     append_results(args.results, rows, {"bench": "floor", **machine()})
     print()
     print_table(rows, list(rows[0]))
     print("(per sample-step counts: XLA's cost analysis of the compiled program, whose scan body (one RK4 step, four "
-          "evaluations) it counts once, the conditionals' two identical branches included; rates: all cores, one "
-          "JAX device, a 32-deep FMA chain, 8-deep tanh and sincos chains on 4M elements, in pairs of values/s)")
+          "evaluations, written out for the count), the conditionals' two identical branches included, so an upper "
+          "bound; rates: XLA's on one device (a 32-deep FMA chain, 8-deep tanh and sincos chains on 4M elements), "
+          "the machine's from a Numba kernel of independent multiply-adds on every core; the machine floor "
+          "charges the transcendentals at XLA's rate)")
 
 
 if __name__ == "__main__":

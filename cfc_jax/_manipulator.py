@@ -53,7 +53,7 @@ def trig_isolated(q1, q2, token) -> Trig:
     ``sin x``, ``cos x`` selects from both kernels by quadrant). Fusion does not cross a
     conditional: the first one computes the reduction and the two kernels of each angle once,
     the second applies the quadrants and the angle-sum identities once. Measured on the full
-    model (B 4096, 2 host devices): 1.6x (f32) and 1.8x (f64) faster than without them
+    model (B 4096, 2 host devices, f64): 1.9x faster than without them (9.0 against 4.7 M/s)
     (BENCHMARKS.md). Under ``vmap`` over ``token`` the conditionals become selects (correct,
     no gain).
     """

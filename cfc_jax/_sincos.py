@@ -161,6 +161,8 @@ def quadrant(n, s, c):
 
 def _sincos_impl(x):
     x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.complexfloating):
+        raise TypeError(f"sincos takes real arguments, got {x.dtype}; use jnp.sin and jnp.cos for complex ones.")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     if x.dtype not in (jnp.float32, jnp.float64):  # float16 / bfloat16: compute in float32

@@ -69,6 +69,11 @@ def test_special_values():
     np.testing.assert_allclose(c[3:], np.cos(np.asarray(x[3:])), rtol=0, atol=1e-16)
     s32, c32 = cfc_jax.sincos(jnp.array([np.inf, 1.0], jnp.float32))
     assert s32.dtype == jnp.float32 and np.isnan(s32[0]) and np.isnan(c32[0])
+    # integers are taken as floats; complex arguments are refused rather than truncated
+    si, ci = cfc_jax.sincos(jnp.arange(3))
+    np.testing.assert_allclose(np.asarray(si), np.sin(np.arange(3.0)), rtol=1e-15)
+    with pytest.raises(TypeError, match="real arguments"):
+        cfc_jax.sincos(jnp.array([1.0 + 1.0j]))
 
 
 def test_derivatives_are_exact():

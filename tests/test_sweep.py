@@ -151,3 +151,22 @@ def test_two_host_devices_give_the_same_result(tmp_path):
     with np.load(path) as two:
         for k in one.metrics:
             np.testing.assert_array_equal(two[k], one.metrics[k])
+
+
+def test_grid_over_the_tangential_loop_equals_separate_sweeps():
+    # Sweeping k_V batches the tangential loop, so the defect and window masks of the sweep's
+    # metrics become per combination (their conditionals turn into selects): the same
+    # metrics as sweeps that keep it unbatched, one k_V at a time.
+    p = cfc_jax.case_study_params()
+    kV = np.array([float(p.k_V), 2.0 * float(p.k_V)])
+    kw = dict(t_final=10.0, dt=1e-3, n_save=100)
+    both = cfc_jax.sweep(p, dict(k_V=kV, k_k=np.array([0.0, 5000.0])), **kw)
+    assert np.isfinite(both.xi_max).all() and both.settled.all()  # the defect is entered and left at rest
+    for i, v in enumerate(kV):
+        one = cfc_jax.sweep(p.replace(k_V=float(v)), dict(k_k=np.array([0.0, 5000.0])), **kw)
+        for k in one.metrics:
+            a, b = np.asarray(both.metrics[k][i]), np.asarray(one.metrics[k])
+            if a.dtype == bool:
+                np.testing.assert_array_equal(a, b, err_msg=k)
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15, err_msg=k)

@@ -3,6 +3,7 @@ import tempfile
 
 import jax
 import pytest
+from hypothesis import settings
 
 # float64 and strict dtype promotion for the tests only; the library never sets them.
 jax.config.update("jax_enable_x64", True)
@@ -16,6 +17,12 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 os.environ.setdefault("CFC_JAX_CACHE_DIR", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+# Property tests draw the same examples on every run (CI must not pass or fail by the luck of
+# the draw); HYPOTHESIS_PROFILE=explore draws new ones on each run, to look for failures.
+settings.register_profile("ci", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session")

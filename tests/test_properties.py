@@ -91,7 +91,12 @@ def test_vmapped_equals_single_runs(ds, profile):
     batch = jax.vmap(lambda c: cfc_jax.simulate(base.replace(**c), **RUN))(cols)
     for i, q in enumerate(ps):
         single = cfc_jax.simulate(base.replace(**{f: getattr(q, f) for f in fields}), **RUN)
-        np.testing.assert_allclose(batch.xi[i], single.xi, rtol=1e-12, atol=1e-15)
+        # not bit for bit: the batched program is vectorized over the batch and XLA may
+        # contract multiply-adds differently there; the rounding difference grows along a
+        # sensitive trajectory (seen: 1e-12 of the signal after 0.8 s). Mixing up batch
+        # members or parameters gives differences of the signal's own size.
+        scale = float(np.nanmax(np.abs(np.asarray(single.xi))))
+        np.testing.assert_allclose(batch.xi[i], single.xi, rtol=1e-9, atol=1e-9 * scale)
         assert bool(batch.diverged[i]) == bool(single.diverged)
 
 

@@ -9,7 +9,16 @@ article is in ``docs/model_notes.md`` and ``docs/perf_notes.md``.
 
 import importlib.metadata as _metadata
 
-from ._closed_form import ClosedForm, SteadyState, closed_form, contact_margin, edge_jump, peak_rate, steady_state
+from ._closed_form import (
+    ClosedForm,
+    SteadyState,
+    closed_form,
+    contact_margin,
+    edge_jump,
+    peak_rate,
+    rest_bias,
+    steady_state,
+)
 from ._closed_loop import MODELS, FullState, ReducedState, initial_state, reduced_normal_rate
 from ._controller import combined_force_control
 from ._environment import contact, surface
@@ -25,7 +34,7 @@ from ._optimize import (
     pareto_front,
     tracking_cost,
 )
-from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, xi_0
+from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
 from ._rollout import DEFAULT_DT, Rollout, check_workspace, settled, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, modes
@@ -66,6 +75,7 @@ __all__ = [
     "desired_tangential",
     "edge_jump",
     "initial_state",
+    "k_e_hat",
     "max_stable_dt",
     "modes",
     "optimize_gains",
@@ -73,6 +83,7 @@ __all__ = [
     "pareto_front",
     "peak_rate",
     "reduced_normal_rate",
+    "rest_bias",
     "rollout_metrics",
     "settled",
     "simulate",

@@ -13,6 +13,14 @@ Steady values (the printed eqs 60-62 and 64 drop ``k_FP``; these hold for any):
 ``tau = (k_FV k_e + k_c) / (k_FP k_e + k_k)`` in contact; ``xi = k_FP F_end / k_k``,
 ``F_err = F_end``, ``tau = k_c / k_k`` off contact (eq 54 with ``k_FP``).
 
+A controller whose stiffness estimate is wrong, ``k_e_hat = k_e (1 + k_e_error)``, uses
+``xi_0 = F_end / k_e_hat`` in eqs (29)-(30) while the surface answers with the true ``k_e``;
+then ``b = k_FP k_e h + k_FP F_end (1 - k_e / k_e_hat)`` in contact (off contact unchanged),
+and ``F_err_ss = (k_e k_k h + k_k F_end (1 - k_e / k_e_hat)) / (k_FP k_e + k_k)``: a stiffness
+overestimate makes the tool press less by ``k_k F_end (1 - k_e/k_e_hat) / (k_FP k_e + k_k)``
+even on the nominal surface (docs/model_notes.md section 7). These are the slow dynamics;
+whether the fast ones are stable is ``cfc_jax.modes``' question.
+
 Contact holds where ``c_n < s``, i.e. ``xi < xi_b = h - xi_0``. Both regimes'
 fixed points lie on the same side of ``xi_b``: their distances to it share the
 numerator ``N = xi_0 (k_FP k_e + k_k) - k_k h``, and on the boundary both vector
@@ -27,7 +35,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._params import Params
+from ._params import Params, xi_0
 
 
 class SteadyState(NamedTuple):
@@ -54,34 +62,74 @@ class ClosedForm(NamedTuple):
     t_switch: jnp.ndarray  # [s] when contact is made or lost (inf: never)
 
 
-def _regimes(p: Params, h):
+def _mismatch(p: Params):
+    # 1 - k_e / k_e_hat: 0 (exactly) when the controller knows the stiffness
+    return p.k_e_error / (1.0 + p.k_e_error)
+
+
+def _regimes(p: Params, h, F_bias=0.0):
     K = p.k_FP * p.k_e + p.k_k
-    contact = (K, p.k_FP * p.k_e * h, p.k_FV * p.k_e + p.k_c)
-    free = (p.k_k, p.k_FP * p.F_end, p.k_c)
+    contact = (K, p.k_FP * p.k_e * h + p.k_FP * p.F_end * _mismatch(p) + F_bias, p.k_FV * p.k_e + p.k_c)
+    free = (p.k_k, p.k_FP * p.F_end + F_bias, p.k_c)
     return contact, free
 
 
-def contact_margin(p: Params, h=None):
-    """``N = xi_0 (k_FP k_e + k_k) - k_k h`` [m N/m]: contact persists in the defect iff ``N <= 0``."""
+def contact_margin(p: Params, h=None, F_bias=0.0):
+    """``N = xi_0 (k_FP k_e + k_k) - k_k h + k_FP F_end (1 - k_e / k_e_hat) + F_bias`` [N]: contact
+    persists in the defect iff ``N <= 0`` (``xi_0 = F_end / k_e_hat``; the last two terms are
+    the mismatch's, see ``steady_state``)."""
     h = p.h if h is None else h
-    return p.F_end / p.k_e * (p.k_FP * p.k_e + p.k_k) - p.k_k * h
+    return xi_0(p) * (p.k_FP * p.k_e + p.k_k) - p.k_k * h + p.k_FP * p.F_end * _mismatch(p) + F_bias
 
 
-def steady_state(p: Params, h=None) -> SteadyState:
-    """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``.
+def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
+    r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
+    desired position) and height ``c_n`` [m].
 
-    Off contact with ``k_k = 0`` there is no steady state (``xi`` drifts at
-    ``k_FP F_end / k_c``): ``xi`` and ``tau`` are returned infinite.
+    At rest the controller's gravity ``G_hat`` (``arm_error``, no ``payload``) misses the
+    plant's ``G`` by ``Delta G = G_hat - G``; in Cartesian terms ``g = J^-T Delta G``. The
+    tangential PD loop answers ``g_tau`` with a position error, ``c_tau = c_tau_d +
+    g_tau / (A_hat_11 k_P)`` (found by fixed-point iteration, since ``g`` depends on the
+    configuration); through the controller's inertia ``A_hat`` its reference leaks into
+    the normal row, and the normal loop settles at ``U_F = -F_bias`` with
+    ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
+    arm mismatch.
+    """
+    from . import _manipulator as man
+
+    c_tau = c_tau_d
+    for _ in range(iterations + 1):
+        q1, q2 = man.inverse_kinematics(p, c_tau, c_n)
+        tr = man.trig(q1, q2)
+        gh1, gh2 = man.gravity(man.controller_arm(p), tr)
+        g1, g2 = man.gravity(man.plant_arm(p), tr)
+        j11, j12, j21, j22 = man.jacobian(p, tr)
+        d1, d2 = gh1 - g1, gh2 - g2
+        inv_det = 1.0 / man.jac_det(p, tr)
+        g_tau, g_n = (j22 * d1 - j21 * d2) * inv_det, (-j12 * d1 + j11 * d2) * inv_det
+        a11, a12, _ = man.cartesian_inertia(man.controller_arm(p), tr)
+        c_tau = c_tau_d + g_tau / (a11 * p.k_P)
+    return g_n - a12 / a11 * g_tau
+
+
+def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
+    """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``,
+    with the controller's stiffness estimate ``k_e_hat`` (``k_e_error``) and a constant
+    residual force ``F_bias`` [N] of its arm model (``U_F = -F_bias`` at rest; ``rest_bias``).
+
+    In contact ``(k_FP k_e + k_k) xi = k_FP k_e h + k_FP F_end (1 - k_e / k_e_hat) + F_bias``,
+    off contact ``k_k xi = k_FP F_end + F_bias``. Off contact with ``k_k = 0`` there is no
+    steady state (``xi`` drifts at ``k_FP F_end / k_c``): ``xi`` and ``tau`` are returned infinite.
     """
     h = p.h if h is None else h
-    (aC, bC, cC), (aN, bN, cN) = _regimes(p, h)
-    in_contact = contact_margin(p, h) <= 0
+    (aC, bC, cC), (aN, bN, cN) = _regimes(p, h, F_bias)
+    in_contact = contact_margin(p, h, F_bias) <= 0
     xi_C = bC / aC
     safe_aN = jnp.where(aN > 0, aN, 1.0)
     xi_N = jnp.where(aN > 0, bN / safe_aN, jnp.sign(bN) * jnp.inf)
     tau_N = jnp.where(aN > 0, cN / safe_aN, jnp.inf)
     xi = jnp.where(in_contact, xi_C, xi_N)
-    xi0 = p.F_end / p.k_e
+    xi0 = xi_0(p)
     F_en = jnp.where(in_contact, p.k_e * (xi_C + xi0 - h), 0.0 * xi_C)
     return SteadyState(
         xi=xi,
@@ -115,7 +163,7 @@ def _linear_response(abc, xi_init, t):
 
 def _response(p: Params, h, xi_init):
     # regime at the start, the regimes before/after the (single) switch, and its time
-    xi0 = p.F_end / p.k_e
+    xi0 = xi_0(p)
     xi_b = h - xi0
     regC, regN = _regimes(p, h)
     d0 = xi_init - xi_b
@@ -153,7 +201,7 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
       t: times [s], any shape.
     """
     h = p.h if h is None else h
-    xi0 = p.F_end / p.k_e
+    xi0 = xi_0(p)
     xi_i = -xi0 if xi_init is None else xi_init
     start_in, r0, r1, xi_b, t_sw, crosses = _response(p, h, xi_i)
     before = t < t_sw
@@ -183,11 +231,13 @@ def edge_jump(p: Params, h=None):
     (61) starts from ``xi(0) = 0`` and so leaves this out. The tool follows until the
     step ends or the surface leaves it (``xi_0 + (alpha - 1) s = 0``)."""
     h = p.h if h is None else h
-    xi0 = p.F_end / p.k_e
+    # the flat steady state: xi = 0, or the mismatch's offset (xi is the controller's)
+    xi_flat = p.k_FP * p.F_end * _mismatch(p) / (p.k_FP * p.k_e + p.k_k)
+    d_flat = xi_flat + xi_0(p)  # penetration there, c_n - s [m]
     alpha = p.k_FV * p.k_e / (p.k_FV * p.k_e + p.k_c)
-    keeps = xi0 + (alpha - 1.0) * h <= 0
-    ds = jnp.where(keeps, h, xi0 / (1.0 - alpha))
-    return alpha * ds
+    keeps = d_flat + (alpha - 1.0) * h <= 0
+    ds = jnp.where(keeps, h, d_flat / (1.0 - alpha))
+    return xi_flat + alpha * ds
 
 
 def peak_rate(p: Params, h=None, xi_init=None):

@@ -10,8 +10,10 @@ constraint ``U_n = U_v`` (eq 45) solved for ``c_n'`` (``reduced_normal_rate``; d
 covers case 1, 3 (in contact) and case 2 (off contact) with one formula.
 
 ``full`` (section 5.2, Fig 13): the joint-space plant of eq (1) with eqs (65)-(73)
-and friction (74), under the controller of eqs (22)-(30) computed from what a real
-controller measures: ``q``, ``q'`` and the normal force. ``F_en'`` and ``F_en''`` come
+and friction (74) (``arm_acceleration``), under the controller of eqs (22)-(30)
+(``control_law``) computed from what a real controller measures: ``q``, ``q'`` and the
+normal force. The controller's copy of the arm and of ``k_e`` may be wrong (``Params``'
+``arm_error``, ``payload``, ``k_e_error``); ``cfc_jax._sampled`` runs the same law sampled. ``F_en'`` and ``F_en''`` come
 from a second-order state-variable filter of the measured force,
 ``F_f'' = w_f^2 (F_en - F_f) - 2 zeta_f w_f F_f'``, whose states give
 ``F_en' ~ F_f'`` and ``F_en'' ~ F_f''`` (cutoff ``w_f``, no algebraic loop).
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 from . import _manipulator as man
 from ._controller import combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
-from ._params import Params
+from ._params import Params, k_e_hat
 from ._trajectory import desired_force, desired_tangential
 
 
@@ -57,10 +59,12 @@ def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
                - k_k\xi + k_c\dot\xi_0}{k_{FV} k_e \chi + k_c}
 
     In contact this is eq (59) (``s' = 0`` inside a flat defect); off contact eq (51).
-    The nominal surface is ``c_n_nom = 0``.
+    The nominal surface is ``c_n_nom = 0``. ``xi_0`` is the controller's,
+    ``F_end / k_e_hat``; the surface answers with the true ``k_e``.
     """
-    xi0 = F_d / p.k_e
-    xi0_dot = F_d_dot / p.k_e
+    k_hat = k_e_hat(p)
+    xi0 = F_d / k_hat
+    xi0_dot = F_d_dot / k_hat
     xi = c_n - xi0
     num = p.k_FP * (F_d - F_en) + p.k_FV * (F_d_dot + p.k_e * chi * s_dot) - p.k_k * xi + p.k_c * xi0_dot
     return num / (p.k_FV * p.k_e * chi + p.k_c)
@@ -77,10 +81,11 @@ def reduced(p: Params, t, x: ReducedState):
     c_n_dot = reduced_normal_rate(p, F_d, F_d_dot, F_en, chi, s_dot, x.c_n)
     dx = ReducedState(x.v_tau, a_tau, c_n_dot)
 
-    xi0_dot = F_d_dot / p.k_e
+    k_hat = k_e_hat(p)
+    xi0_dot = F_d_dot / k_hat
     F_err = F_d - F_en
     F_err_dot = F_d_dot - p.k_e * chi * (c_n_dot - s_dot)
-    xi, xi_dot = x.c_n - F_d / p.k_e, c_n_dot - xi0_dot
+    xi, xi_dot = x.c_n - F_d / k_hat, c_n_dot - xi0_dot
     fc = combined_force_control(p, F_err, F_err_dot, xi, xi_dot)
     signals = dict(
         c_tau=x.c_tau, c_n=x.c_n, F_en=F_en, F_err=F_err, xi=xi, xi_dot=xi_dot,
@@ -89,91 +94,143 @@ def reduced(p: Params, t, x: ReducedState):
     return dx, signals
 
 
-def full(p: Params, t, x: FullState, trig=man.trig_isolated):
-    r"""Full nonlinear closed loop in joint space.
+class Measurement(NamedTuple):
+    """What the controller reads (scalars): joint angles [rad] and rates [rad/s], the normal
+    force [N] and the estimates of its first [N/s] and second [N/s^2] derivatives."""
 
-    Control (eq 22 mapped to joints by ``u = J^T U``): with ``v_hat = E theta'_hat =
-    [c_tau', F_f' / k_e]`` and ``q_hat' = J^-1 v_hat``, eq (10) gives
-    ``J^T A = M J^-1`` and ``J^T H v_hat = C q_hat' - M J^-1 J' q_hat'``, so
+    q1: object
+    q2: object
+    w1: object
+    w2: object
+    F_en: object
+    F_dot: object
+    F_ddot: object
+
+
+class Control(NamedTuple):
+    """What the controller computes (scalars): joint torques ``u`` [N m], and for the record
+    ``U_n, U_v, U_F`` [N] (eqs 26-29), ``u_m`` [N] the model-based part ``A beta + H E theta' + B``
+    (Fig 14a) and ``F_et`` [N] the friction compensation (Fig 14b)."""
+
+    u1: object
+    u2: object
+    U_n: object
+    U_v: object
+    U_F: object
+    um1: object
+    um2: object
+    F_et: object
+
+
+def control_law(p: Params, t, m: Measurement, tr: man.Trig) -> Control:
+    r"""The combined force controller, eqs (22)-(30), mapped to joint torques by ``u = J^T U``.
+
+    It knows the arm as ``controller_arm(p)`` and the surface stiffness as ``k_e_hat``.
+    ``tr`` is the trigonometry of the measured angles. With ``v_hat = E theta'_hat =
+    [c_tau', F_en'_hat / k_e_hat]`` and ``q_hat' = J^-1 v_hat``, eq (10) gives ``J^T A = M J^-1``
+    and ``J^T H v_hat = C q_hat' - M J^-1 J' q_hat'``, so
 
     .. math::
-        u = M J^{-1}(\beta - \dot J \hat{\dot q}) + C \hat{\dot q} + F + G + J^T F_C.
+        u = M J^{-1}(eta - \dot J \hat{\dot q}) + C \hat{\dot q} + F + G + J^T F_C,
+        \qquad F_C = [F_{et},\; U_F + F_{en}].
+    """
+    a = man.controller_arm(p)
+    k_hat = k_e_hat(p)
+    pos_d, vel_d, acc_d = desired_tangential(p, t)
+    F_d, F_d_dot, _ = desired_force(p, t)
+    c_tau, c_n = man.forward_kinematics(p, tr)
+    j11, j12, j21, j22 = man.jacobian(p, tr)
+    v_tau = j11 * m.w1 + j12 * m.w2  # eq (3)
+    v_n = j21 * m.w1 + j22 * m.w2
 
-    Plant, eq (1): ``M q'' = u - C q' - F - G + J^T lambda`` with
+    beta_tau = tangential_reference(p, pos_d, vel_d, acc_d, c_tau, v_tau)
+    beta_n = m.F_ddot / k_hat
+    xi, xi_dot = c_n - F_d / k_hat, v_n - F_d_dot / k_hat
+    fc = combined_force_control(p, F_d - m.F_en, F_d_dot - m.F_dot, xi, xi_dot)
+    F_et = p.mu * jnp.abs(m.F_en) * friction_sign(p, v_tau)  # cancels the measured friction
+    FC_tau, FC_n = F_et, fc.U_F + m.F_en  # eq (25) plus the reaction feed forward
+
+    qh1, qh2 = man.jac_solve(p, tr, v_tau, m.F_dot / k_hat)
+    jd1, jd2 = man.jac_dot_times(p, tr, m.w1, m.w2, qh1, qh2)
+    r1, r2 = man.jac_solve(p, tr, beta_tau - jd1, beta_n - jd2)  # J^-1 (beta - J' q_hat')
+    m11, m12, m22 = man.mass_matrix(a, tr)
+    cq1, cq2 = man.coriolis_times(a, tr, m.w1, m.w2, qh1, qh2)
+    fv1, fv2 = man.viscous(a, m.w1, m.w2)
+    g1, g2 = man.gravity(a, tr)
+    t1 = m11 * r1 + m12 * r2 + cq1 + fv1 + g1  # the model-based torques, J^T (A beta + H v_hat + B)
+    t2 = m12 * r1 + m22 * r2 + cq2 + fv2 + g2
+    inv_det = 1.0 / man.jac_det(p, tr)
+    um1 = (j22 * t1 - j21 * t2) * inv_det  # J^-T
+    um2 = (-j12 * t1 + j11 * t2) * inv_det
+    u1 = t1 + j11 * FC_tau + j21 * FC_n
+    u2 = t2 + j12 * FC_tau + j22 * FC_n
+    return Control(u1, u2, fc.U_n, fc.U_v, fc.U_F, um1, um2, F_et)
+
+
+def arm_acceleration(p: Params, tr: man.Trig, w1, w2, u1, u2, lam_tau, lam_n):
+    """Eq (1) solved for ``q''`` [rad/s^2] with the plant's arm (``plant_arm``, payload included):
+    ``M q'' = u - C q' - F - G + J^T lambda``."""
+    a = man.plant_arm(p)
+    j11, j12, j21, j22 = man.jacobian(p, tr)
+    cw1, cw2 = man.coriolis_times(a, tr, w1, w2, w1, w2)
+    fv1, fv2 = man.viscous(a, w1, w2)
+    g1, g2 = man.gravity(a, tr)
+    b1 = u1 - cw1 - fv1 - g1 + j11 * lam_tau + j21 * lam_n
+    b2 = u2 - cw2 - fv2 - g2 + j12 * lam_tau + j22 * lam_n
+    return man.mass_solve(a, tr, b1, b2)
+
+
+def contact_at(p: Params, tr: man.Trig, w1, w2):
+    """The tool and the surface under it: ``(c_tau, c_n, v_tau, v_n, s, F_en, lam_tau, lam_n)``
+    (eqs 3, 57, 72, 74) for the configuration ``tr`` and joint rates ``w``."""
+    c_tau, c_n = man.forward_kinematics(p, tr)
+    j11, j12, j21, j22 = man.jacobian(p, tr)
+    v_tau, v_n = j11 * w1 + j12 * w2, j21 * w1 + j22 * w2
+    s = surface(p, c_tau)
+    F_en, _ = contact(p, c_n - s)
+    return c_tau, c_n, v_tau, v_n, s, F_en, friction_force(p, F_en, v_tau), -F_en
+
+
+def force_filter_ddot(p: Params, F_en, F_f, F_f_dot):
+    """The second-order state-variable filter's ``F_f''`` [N/s^2], the estimate of ``F_en''``."""
+    return p.w_f**2 * (F_en - F_f) - 2.0 * p.zeta_f * p.w_f * F_f_dot
+
+
+def plant_signals(p: Params, t, tr, x, ctl: Control, phys) -> dict:
+    """The signals of ``Rollout`` from the true plant (``phys = contact_at(...)``) and the
+    controller's output ``ctl``. ``xi`` is the controller's variable, ``c_n - F_d / k_e_hat``."""
+    c_tau, c_n, v_tau, v_n, s, F_en, _, _ = phys
+    F_d, F_d_dot, _ = desired_force(p, t)
+    k_hat = k_e_hat(p)
+    return dict(
+        c_tau=c_tau, c_n=c_n, F_en=F_en, F_err=F_d - F_en, xi=c_n - F_d / k_hat, xi_dot=v_n - F_d_dot / k_hat,
+        U_n=ctl.U_n, U_v=ctl.U_v, U_F=ctl.U_F, in_contact=(c_n - s) < 0, surface=s,
+        q=jnp.stack([x.q1, x.q2]), q_dot=jnp.stack([x.w1, x.w2]),
+        u_m=jnp.stack([ctl.um1, ctl.um2]), F_et=ctl.F_et, u=jnp.stack([ctl.u1, ctl.u2]),
+    )
+
+
+def full(p: Params, t, x: FullState, trig=man.trig_isolated):
+    r"""Full nonlinear closed loop in joint space, continuous control.
+
+    The controller (``control_law``) reads the exact ``q``, ``q'`` and normal force; it
+    estimates ``F_en'`` and ``F_en''`` with the filter states (``F_en' ~ F_f'``,
+    ``F_en'' ~ F_f''``). The plant (``arm_acceleration``) is eq (1) with
     ``lambda = [-mu |F_en| sign(c_tau'), -F_en]`` (eq 74, friction opposing motion).
+    Without mismatch the model-based terms cancel and this is eq (31).
 
     ``trig(q1, q2, t) -> Trig`` evaluates the trigonometry (default: ``cfc_jax.sincos``
     behind conditionals, ``cfc_jax._manipulator.trig_isolated``); the tests pass one built on
     ``jnp.sin``/``jnp.cos`` to check that whole rollouts agree to round-off.
     """
-    pos_d, vel_d, acc_d = desired_tangential(p, t)
-    F_d, F_d_dot, _ = desired_force(p, t)
     tr = trig(x.q1, x.q2, t)
-    c_tau, c_n = man.forward_kinematics(p, tr)
-    j11, j12, j21, j22 = man.jacobian(p, tr)
-    v_tau = j11 * x.w1 + j12 * x.w2  # eq (3)
-    v_n = j21 * x.w1 + j22 * x.w2
-
-    # environment: what the force sensor measures
-    s = surface(p, c_tau)
-    F_en, _ = contact(p, c_n - s)
-    lam_tau = friction_force(p, F_en, v_tau)
-    lam_n = -F_en
-
-    # force filter: estimates of F_en' and F_en''
-    F_hat_dot = x.F_f_dot
-    F_hat_ddot = p.w_f**2 * (F_en - x.F_f) - 2.0 * p.zeta_f * p.w_f * x.F_f_dot
-
-    # controller, eqs (23)-(30), from measured q, q', F_en and the filter
-    beta_tau = tangential_reference(p, pos_d, vel_d, acc_d, c_tau, v_tau)
-    beta_n = F_hat_ddot / p.k_e
-    xi0 = F_d / p.k_e
-    xi, xi_dot = c_n - xi0, v_n - F_d_dot / p.k_e
-    F_err = F_d - F_en
-    fc = combined_force_control(p, F_err, F_d_dot - F_hat_dot, xi, xi_dot)
-    F_et = p.mu * jnp.abs(F_en) * friction_sign(p, v_tau)  # cancels the measured friction
-    FC_tau, FC_n = F_et, fc.U_F + F_en  # eq (25) plus the reaction feed forward
-
-    vh_tau, vh_n = v_tau, F_hat_dot / p.k_e
-    qh1, qh2 = man.jac_solve(p, tr, vh_tau, vh_n)
-    jd1, jd2 = man.jac_dot_times(p, tr, x.w1, x.w2, qh1, qh2)
-    r1, r2 = man.jac_solve(p, tr, beta_tau - jd1, beta_n - jd2)  # J^-1 (beta - J' q_hat')
-
-    # closed loop: M q'' = M J^-1(beta - J' q_hat') + C (q_hat' - q') + J^T (F_C + lambda)
-    cq1, cq2 = man.coriolis_times(p, tr, x.w1, x.w2, qh1 - x.w1, qh2 - x.w2)
-    f_tau, f_n = FC_tau + lam_tau, FC_n + lam_n
-    b1 = cq1 + j11 * f_tau + j21 * f_n
-    b2 = cq2 + j12 * f_tau + j22 * f_n
-    m1, m2 = man.mass_solve(p, tr, b1, b2)
-    dw1, dw2 = r1 + m1, r2 + m2
-    dx = FullState(x.w1, x.w2, dw1, dw2, x.F_f_dot, F_hat_ddot)
-
-    # signals (not needed by the integration)
-    a11, a12, a22 = man.cartesian_inertia(p, tr)
-    ch1, ch2 = man.coriolis_times(p, tr, x.w1, x.w2, qh1, qh2)
-    fv1, fv2 = man.viscous(p, x.w1, x.w2)
-    g1, g2 = man.gravity(p, tr)
-    # J^-T z for the Cartesian terms H v_hat and B of eq (10)
-    inv_det = 1.0 / man.jac_det(p, tr)
-
-    def jt_solve(z1, z2):
-        return (j22 * z1 - j21 * z2) * inv_det, (-j12 * z1 + j11 * z2) * inv_det
-
-    hc1, hc2 = jt_solve(ch1, ch2)
-    H1 = hc1 - (a11 * jd1 + a12 * jd2)
-    H2 = hc2 - (a12 * jd1 + a22 * jd2)
-    B1, B2 = jt_solve(fv1 + g1, fv2 + g2)
-    um1 = a11 * beta_tau + a12 * beta_n + H1 + B1
-    um2 = a12 * beta_tau + a22 * beta_n + H2 + B2
-    U1, U2 = um1 + FC_tau, um2 + FC_n
-    signals = dict(
-        c_tau=c_tau, c_n=c_n, F_en=F_en, F_err=F_err, xi=xi, xi_dot=xi_dot,
-        U_n=fc.U_n, U_v=fc.U_v, U_F=fc.U_F, in_contact=(c_n - s) < 0, surface=s,
-        q=jnp.stack([x.q1, x.q2]), q_dot=jnp.stack([x.w1, x.w2]),
-        u_m=jnp.stack([um1, um2]), F_et=F_et,
-        u=jnp.stack([j11 * U1 + j21 * U2, j12 * U1 + j22 * U2]),
-    )
-    return dx, signals
+    phys = contact_at(p, tr, x.w1, x.w2)
+    F_en, lam_tau, lam_n = phys[5], phys[6], phys[7]
+    F_ddot = force_filter_ddot(p, F_en, x.F_f, x.F_f_dot)
+    ctl = control_law(p, t, Measurement(x.q1, x.q2, x.w1, x.w2, F_en, x.F_f_dot, F_ddot), tr)
+    dw1, dw2 = arm_acceleration(p, tr, x.w1, x.w2, ctl.u1, ctl.u2, lam_tau, lam_n)
+    dx = FullState(x.w1, x.w2, dw1, dw2, x.F_f_dot, F_ddot)
+    return dx, plant_signals(p, t, tr, x, ctl, phys)
 
 
 MODELS = {"reduced": reduced, "full": full}

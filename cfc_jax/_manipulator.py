@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import Params
+from ._params import ARRAY_FIELDS, GRAVITY, Params
 from ._sincos import quadrant, reduced_kernels, sincos
 
 
@@ -60,6 +60,32 @@ def trig_isolated(q1, q2, token) -> Trig:
     pred = jnp.isfinite(token)
     k = jax.lax.cond(pred, _kernels, _kernels, q1, q2)
     return jax.lax.cond(pred, _finish, _finish, *k)
+
+
+def _with(p: Params, **fields) -> Params:
+    # a copy with some leaves changed, without the constructor's checks (traced values)
+    q = object.__new__(Params)
+    for k in ARRAY_FIELDS:
+        object.__setattr__(q, k, fields.get(k, getattr(p, k)))
+    object.__setattr__(q, "profile", p.profile)
+    return q
+
+
+def plant_arm(p: Params) -> Params:
+    """The arm the plant is: ``a1..a7`` with the ``payload`` [kg], a point mass at the tool.
+
+    At the tool ``(l1 cos q1 + l2 cos q2, l1 sin q1 + l2 sin q2)`` a mass ``m`` adds
+    ``m l1^2``, ``m l1 l2 cos(q2 - q1)``, ``m l2^2`` to eq (65)'s ``M`` and
+    ``m g (l1 cos q1, l2 cos q2)`` to eq (68)'s ``G``."""
+    m = p.payload
+    return _with(p, a1=p.a1 + m * p.l1 * p.l1, a2=p.a2 + m * p.l1 * p.l2, a3=p.a3 + m * p.l2 * p.l2,
+                 a6=p.a6 + m * GRAVITY * p.l1, a7=p.a7 + m * GRAVITY * p.l2)
+
+
+def controller_arm(p: Params) -> Params:
+    """The arm the controller believes in: ``a_i (1 + arm_error)`` for ``a1..a7``, no payload."""
+    f = 1.0 + p.arm_error
+    return _with(p, **{k: getattr(p, k) * f for k in ("a1", "a2", "a3", "a4", "a5", "a6", "a7")})
 
 
 def forward_kinematics(p: Params, tr: Trig):

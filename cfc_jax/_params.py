@@ -29,7 +29,7 @@ import numpy as np
 
 PROFILES = ("step", "uniform", "cavity", "ramp", "sine")
 
-# field -> (unit, rule) ; rule is one of "any", "pos" (> 0), "nonneg" (>= 0)
+# field -> (unit, rule) ; rule is one of "any", "pos" (> 0), "nonneg" (>= 0), "gt-1" (> -1)
 _FIELDS: dict[str, tuple[str, str]] = {
     # plant, eqs (65)-(71), section 5.2
     "a1": ("kg m^2", "pos"),
@@ -70,7 +70,16 @@ _FIELDS: dict[str, tuple[str, str]] = {
     # smoothing of the non-smooth terms (0 = exact model)
     "eps_contact": ("m", "nonneg"),
     "eps_friction": ("m/s", "nonneg"),
+    # what the controller gets wrong (0 = it knows the plant exactly); full model
+    "k_e_error": ("-", "gt-1"),
+    "arm_error": ("-", "gt-1"),
+    "payload": ("kg", "nonneg"),
+    # measurement noise per sensor sample (sampled control only)
+    "sigma_F": ("N", "nonneg"),
+    "sigma_q": ("rad", "nonneg"),
 }
+# Gravity [m/s^2] for the payload's share of a6, a7 (eq 68 holds it inside a6, a7).
+GRAVITY = 9.81
 
 ARRAY_FIELDS: tuple[str, ...] = tuple(_FIELDS)
 UNITS: dict[str, str] = {k: u for k, (u, _) in _FIELDS.items()}
@@ -125,6 +134,18 @@ class Params:
     ``min(d, 0)`` in the contact law by ``-eps softplus(-d/eps)``; ``eps_friction``
     [m/s] replaces ``sign(v)`` by ``tanh(v/eps)``.
 
+    Model mismatch (the controller's copy of the plant; 0 = exact knowledge, as in the
+    article): ``k_e_error`` [-], the controller uses ``k_e_hat = k_e (1 + k_e_error)`` in
+    eqs (23), (29), (30) (relative, so that sweeping ``k_e`` never creates a mismatch);
+    ``arm_error`` [-], it uses ``a_i (1 + arm_error)`` for ``a1..a7``; ``payload`` [kg], a
+    point mass at the tool that the plant carries and the controller does not know (it
+    adds ``m l1^2, m l1 l2, m l2^2`` to ``a1, a2, a3`` and ``m g l1, m g l2`` to ``a6, a7``).
+    The reduced model (exact cancellation) uses ``k_e_error`` only.
+
+    Noise (sampled control, ``simulate(..., sensor_period=...)``): ``sigma_F`` [N] and
+    ``sigma_q`` [rad], standard deviations of white Gaussian noise added to each sample of
+    the force and of each joint angle.
+
     Construct with keywords; floats become arrays. With concrete values the
     constructor validates (``ValueError`` naming the field). ``replace(**fields)``
     returns a new validated instance.
@@ -163,6 +184,11 @@ class Params:
     t_c4: Any = 8.0
     eps_contact: Any = 0.0
     eps_friction: Any = 0.0
+    k_e_error: Any = 0.0
+    arm_error: Any = 0.0
+    payload: Any = 0.0
+    sigma_F: Any = 0.0
+    sigma_q: Any = 0.0
     profile: str = "step"
 
     def __post_init__(self):
@@ -215,6 +241,8 @@ def _check(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"Params.{name} [{unit}] must be > 0{why}, got {arr}.")
     if rule == "nonneg" and not np.all(arr >= 0):
         raise ValueError(f"Params.{name} [{unit}] must be >= 0, got {arr}.")
+    if rule == "gt-1" and not np.all(arr > -1):
+        raise ValueError(f"Params.{name} [{unit}] must be > -1 (a relative error; -1 would make the estimate 0), got {arr}.")
 
 
 def _check_joint(p: Params) -> None:
@@ -270,6 +298,12 @@ def case_study_params(**overrides) -> Params:
     return Params(**base)
 
 
+def k_e_hat(p: Params):
+    """The controller's estimate of the stiffness, ``k_e (1 + k_e_error)`` [N/m]."""
+    return p.k_e * (1.0 + p.k_e_error)
+
+
 def xi_0(p: Params):
-    """Environment deformation under the demanded force, ``xi_0 = F_end / k_e`` [m] (eq 30)."""
-    return p.F_end / p.k_e
+    """Environment deformation under the demanded force, ``xi_0 = F_end / k_e`` [m] (eq 30), as the
+    controller computes it: with its stiffness estimate ``k_e_hat`` (``k_e`` unless ``k_e_error``)."""
+    return p.F_end / k_e_hat(p)

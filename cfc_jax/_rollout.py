@@ -11,14 +11,16 @@ from __future__ import annotations
 import functools
 import math
 import os
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_loop
+from . import _closed_loop, _sampled
 from ._integrators import INTEGRATORS
+from ._io import CfcWarning
 from ._params import ARRAY_FIELDS, Params, _is_concrete, check_choice
 from ._stability import max_stable_dt
 
@@ -76,8 +78,32 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
+def noise_without_key(p: Params, sampling) -> jax.Array:
+    """Whether noise is asked for (``sigma_F`` or ``sigma_q`` > 0) and none can be drawn (no
+    key): traced values cannot be refused beforehand, so such a run is flagged diverged at 0."""
+    if sampling is not None and sampling.noisy:
+        return jnp.array(False)
+    return (p.sigma_F > 0) | (p.sigma_q > 0)
+
+
+def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=None, key=None):
+    """``(x0, advance(i, t, x) -> x, signals(t, x) -> dict)`` of one run: the continuous closed
+    loop (``sampling=None``) or the sampled controller (``cfc_jax._sampled``, with ``counts``)."""
+    if sampling is not None:
+        return (_sampled.initial(p, sampling), _sampled.stepper(p, sampling, counts, dt, integrator, key),
+                lambda t, x: _sampled.signals(p, t, x))
+    rhs = _closed_loop.MODELS[model]
+    step = INTEGRATORS[integrator]
+    f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
+
+    def advance(i, t, x):
+        return step(f, t, x, dt, scan_stages=_closed_loop.SCAN_STAGES[model])
+
+    return _closed_loop.initial_state(p, model), advance, lambda t, x: rhs(p, t, x)[1]
+
+
 def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int,
-              checkpoint: bool = True):
+              checkpoint: bool = True, sampling=None, counts=None, key=None):
     """The scan of ``simulate`` (unbatched, not jitted; ``sweep`` has its own, which folds
     every step into metrics instead of keeping states).
 
@@ -90,15 +116,10 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     states finite is what keeps gradients finite: a NaN state would put ``0 * NaN``
     into the derivative with respect to every parameter that the signals read.
     """
-    rhs = _closed_loop.MODELS[model]
-    step = INTEGRATORS[integrator]
-    x0 = _closed_loop.initial_state(p, model)
     dtype = jnp.result_type(float)
     dt = jnp.asarray(dt, dtype)
-    f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
-
-    def advance(t, x):
-        return step(f, t, x, dt, scan_stages=_closed_loop.SCAN_STAGES[model])
+    x0, advance, _ = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
+                            key=key)
 
     if checkpoint:
         # Also per step: the backward pass of a segment then keeps one state per step and
@@ -110,7 +131,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     def one_step(carry, _):
         x, bad, t_bad, i = carry
         t = i.astype(dtype) * dt
-        x_new = advance(t, x)
+        x_new = advance(i, t, x)
         newly = ~_healthy(x_new) & ~bad
         t_bad = jnp.where(newly, t + dt, t_bad)
         bad = bad | newly
@@ -125,19 +146,23 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
 
     if checkpoint:
         segment = jax.checkpoint(segment)
-    init = (x0, jnp.array(False), jnp.array(jnp.inf, dtype), jnp.array(0, jnp.int32))
+    bad0 = noise_without_key(p, sampling)
+    init = (x0, bad0, jnp.where(bad0, 0.0, jnp.inf).astype(dtype), jnp.array(0, jnp.int32))
     (_, bad, t_bad, _), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
-    bad_at = jnp.concatenate([jnp.zeros((1,), bool), bad_at])
+    bad_at = jnp.concatenate([bad0[None], bad_at])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
     return ts, xs, bad_at, bad, t_bad
 
 
-def signals(p: Params, model: str, ts, xs, bad_at=None) -> dict:
+def signals(p: Params, model: str, ts, xs, bad_at=None, sampling=None) -> dict:
     """The signals of ``Rollout`` at saved times ``ts`` and states ``xs``; NaN (``False``
     for ``in_contact``) where ``bad_at`` marks a diverged sample."""
-    rhs = _closed_loop.MODELS[model]
-    sig = jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
+    if sampling is not None:
+        sig = jax.vmap(lambda t, x: _sampled.signals(p, t, x))(ts, xs)
+    else:
+        rhs = _closed_loop.MODELS[model]
+        sig = jax.vmap(lambda t, x: rhs(p, t, x)[1])(ts, xs)
     if bad_at is None:
         return sig
 
@@ -148,14 +173,16 @@ def signals(p: Params, model: str, ts, xs, bad_at=None) -> dict:
     return {k: mask(v) for k, v in sig.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint"))
-def _run(p: Params, dt, *, model: str, integrator: str, n_seg: int, save_every: int,
-         checkpoint: bool = True) -> Rollout:
-    # dt is traced: a new step size reuses the compiled program (only the step count,
-    # which sets the scan length, is static).
+@functools.partial(jax.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint", "sampling"))
+def _run(p: Params, dt, key=None, counts=None, *, model: str, integrator: str, n_seg: int, save_every: int,
+         checkpoint: bool = True, sampling=None) -> Rollout:
+    # dt and the board's periods (counts) are traced: a new step size or control rate reuses
+    # the compiled program (only the step count, which sets the scan length, the delay,
+    # which sets the buffer, and whether noise is drawn are static).
     ts, xs, bad_at, bad, t_bad = integrate(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
-                                              save_every=save_every, checkpoint=checkpoint)
-    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs, bad_at))
+                                           save_every=save_every, checkpoint=checkpoint, sampling=sampling,
+                                           counts=counts, key=key)
+    return Rollout(t=ts, diverged=bad, t_diverged=t_bad, **signals(p, model, ts, xs, bad_at, sampling))
 
 
 def _is_all_concrete(p: Params) -> bool:
@@ -209,7 +236,7 @@ def auto_dt(model: str, bound: float) -> float:
     return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
 
 
-def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool) -> float:
+def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool, sampled: bool = False) -> float:
     """The step size ``simulate`` uses; the same whatever transformation ``p`` went through.
 
     ``None``: the model's default ``DEFAULT_DT[model]``. ``"auto"``: the default, or a
@@ -227,12 +254,12 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
                 "(inside jit, vmap or grad). Give dt as a number (cfc_jax.max_stable_dt(params, model) gives the "
                 "bound), so that every run of the batch uses the same step."
             )
-        return auto_dt(model, max_stable_dt(p, model, integrator, t_final)[0])
+        return auto_dt(model, max_stable_dt(p, model, integrator, t_final, sampled)[0])
     if isinstance(dt, jax.core.Tracer):
         raise ValueError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
     dt = seconds("dt", DEFAULT_DT[model] if dt is None else dt, ", None or 'auto'")
     if concrete and check:
-        bound, (lam, label) = max_stable_dt(p, model, integrator, t_final)
+        bound, (lam, label) = max_stable_dt(p, model, integrator, t_final, sampled)
         if dt > bound:
             raise ValueError(
                 f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s for these gains "
@@ -347,6 +374,10 @@ def simulate(
     integrator: str = "rk4",
     check_stability: bool = True,
     checkpoint: bool = True,
+    control_period: float | None = None,
+    sensor_period: float | None = None,
+    delay: int = 0,
+    key=None,
 ) -> Rollout:
     """Simulate the closed loop from the start of section 5 for ``t_final`` seconds.
 
@@ -370,6 +401,19 @@ def simulate(
         and recompute the steps between (``jax.checkpoint``), and within a segment one state
         per step, each step's intermediates recomputed as it is transposed; memory then grows
         with the number of saved samples, not of steps. No effect on the forward run.
+      control_period: [s] the full model's controller as it runs on a board
+        (``cfc_jax._sampled``): the control is computed every ``control_period`` from the
+        latest measurement and held (zero-order hold). ``None`` (and no ``sensor_period``):
+        the continuous controller.
+      sensor_period: [s] ``q``, ``q'`` and the force are sampled at this period and
+        ``F_en'``, ``F_en''`` come from the discrete force filter (bandwidth ``w_f``). ``None``
+        with a ``control_period``: sampled every ``dt``. Without a ``control_period`` the
+        control is computed at every sample. Both periods are whole multiples of ``dt``.
+      delay: the measurements reach the controller this many sensor periods late.
+      key: a ``jax.random`` key for the measurement noise (``Params.sigma_F``, ``sigma_q``),
+        needed when they are > 0; the same key repeats a run bit for bit, ``vmap`` over keys
+        gives a Monte Carlo batch. Under a transformation a noisy run without a key (which
+        cannot be refused beforehand) comes back diverged at ``t = 0``.
 
     With concrete parameters the full model's desired path is also checked against the
     arm's workspace (``check_workspace``), and the saved samples against free memory.
@@ -383,15 +427,32 @@ def simulate(
         raise TypeError(f"params must be a cfc_jax.Params, got {type(params).__name__}.")
     check_unbatched(params)
     t_final = seconds("t_final", t_final)
-    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability)
+    sampled = control_period is not None or sensor_period is not None
+    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability, sampled and model == "full")
     t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    sampling = _sampled.plan(params, model, dt, t_final, control_period, sensor_period, delay, key)
+    warn_unstable_reduced(params, model)
     n_fields = 14 if model == "reduced" else 26
     check_memory((n_seg + 1) * n_fields * jnp.zeros((), float).dtype.itemsize * 2, "the saved samples",
                  "save fewer samples (save_every)")
     if model == "full" and _is_all_concrete(params):
         check_workspace(params, t_final)
-    return _run(params, dt, model=model, integrator=integrator, n_seg=n_seg, save_every=save_every,
-                checkpoint=bool(checkpoint))
+    board = None if sampling is None else sampling.static()
+    counts = None if sampling is None else sampling.counts()
+    return _run(params, dt, key if sampling is not None and sampling.noisy else None, counts, model=model,
+                integrator=integrator, n_seg=n_seg, save_every=save_every, checkpoint=bool(checkpoint),
+                sampling=board)
+
+
+def warn_unstable_reduced(p: Params, model: str) -> None:
+    """Warn when the reduced model is asked for an underestimated stiffness: it shows the slow
+    manifold only, while the fast mode it leaves out is unstable (``cfc_jax.modes``)."""
+    if model == "reduced" and _is_concrete(p.k_e_error) and np.any(np.asarray(p.k_e_error) < 0):
+        warnings.warn(
+            f"k_e_error={float(np.min(np.asarray(p.k_e_error))):+.3g} < 0: with an underestimated stiffness the "
+            "exact-cancellation loop is unstable (a fast mode that the reduced model leaves out, see "
+            "cfc_jax.modes(p, 'reduced')); only model='full' with its force filter can tell whether it holds.",
+            CfcWarning, stacklevel=3)
 
 
 def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rtol: float = SETTLED_RTOL) -> dict:

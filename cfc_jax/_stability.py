@@ -12,6 +12,19 @@ The modes of the closed loop, for a given set of gains:
   + ((k_FV k_e + k_c) w^2 + 2 zeta w K) s + K w^2`` with ``K = k_FP k_e + k_k``;
   off contact ``m s^2 + k_c s + k_k`` and the filter's own two poles.
   ``m`` varies along the path; it is sampled there.
+- with a stiffness estimate ``k_e_hat = k_e (1 + e)`` the controller's ``beta_n =
+  F_f'' / k_e_hat`` no longer cancels the inertia: ``m s^2 (1 - r G) + ...`` with
+  ``r = k_e / k_e_hat``, which adds ``m w^2 (1 - r)`` to the quartic's ``s^2``
+  coefficient (``w^2 (m - r m_hat)`` when the controller's inertia ``m_hat`` is wrong too:
+  ``arm_error``, ``payload``). An underestimate (``e < 0``) makes it smaller and, past
+  ``m w^2 e / (1 + e) < -(K + 2 zeta w k_c)``, negative: unstable, the sooner the wider
+  the filter. The reduced model is the limit ``w -> inf`` (exact ``F_en''``): there the
+  fast mode ``m (1 - r) s + (k_FV k_e + k_c) = 0`` is unstable for any underestimate,
+  and it is reported with the reduced model's modes.
+- sampled control (``sampled=True``): the integration step sees only the plant between
+  control instants (torques held): in contact the arm on the surface,
+  ``m s^2 + k_e = 0``; the stability of the sampled loop itself is the control
+  period's, judged by running it (``diverged``).
 
 A step ``dt`` is stable when ``|R(lambda dt)| <= 1`` for every mode, ``R`` being the
 integrator's stability function. This is a linear estimate: the model is only
@@ -37,29 +50,50 @@ def _path_mass(p: Params, ts):
     x_path = desired_tangential(p, ts)[0]
     y = jnp.full_like(x_path, p.F_end / p.k_e)
     q1, q2 = man.inverse_kinematics(p, x_path, y)
-    return man.normal_effective_mass(p, man.trig(q1, q2))
+    tr = man.trig(q1, q2)
+    # the plant's (payload included) and the controller's normal inertia
+    return man.normal_effective_mass(man.plant_arm(p), tr), man.normal_effective_mass(man.controller_arm(p), tr)
 
 
 def _np(x):
     return np.asarray(x, dtype=float)
 
 
-def modes(p: Params, model: str, t_final: float = 10.0) -> list[tuple[complex, str]]:
-    """Eigenvalues [1/s] of the linearized closed loop, each with a label."""
+def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -> list[tuple[complex, str]]:
+    """Eigenvalues [1/s] of the linearized closed loop, each with a label (``sampled``: of
+    the plant between control instants, which is what bounds the integration step)."""
     k_P, k_V, k_e = _np(p.k_P), _np(p.k_V), _np(p.k_e)
     k_FP, k_FV, k_k, k_c = _np(p.k_FP), _np(p.k_FV), _np(p.k_k), _np(p.k_c)
+    one_minus_r = _np(p.k_e_error) / (1.0 + _np(p.k_e_error))  # 1 - k_e / k_e_hat
     out: list[tuple[complex, str]] = []
+
+    def ends():
+        # (plant, controller) normal inertia [kg] where the plant's is least and most
+        m_n, m_hat = (np.asarray(v) for v in _path_mass(p, jnp.linspace(0.0, t_final, 33)))
+        return [(float(m_n[i]), float(m_hat[i])) for i in (int(np.argmin(m_n)), int(np.argmax(m_n)))]
+
+    if sampled:
+        for m, _ in ends():
+            for r in np.roots([m, 0.0, k_e]):
+                out.append((complex(r), f"arm on the surface, torques held, m = {m:.3g} kg"))
+        return out
     for r in np.roots([1.0, k_V, k_P]):
         out.append((complex(r), "tangential error (eq 39)"))
     K = k_FP * k_e + k_k
     if model == "reduced":
         out.append((complex(-K / (k_FV * k_e + k_c)), "normal, in contact (eq 59)"))
         out.append((complex(-k_k / k_c), "normal, off contact (eq 53)"))
+        if one_minus_r != 0:
+            for m, _ in ends():
+                out.append((complex(-(k_FV * k_e + k_c) / (m * one_minus_r)),
+                            f"normal, in contact, fast: stiffness estimate k_e_error = {float(p.k_e_error):+.3g} "
+                            f"with exact F_en'' (filter w_f -> inf), m = {m:.3g} kg"))
         return out
     w, z = _np(p.w_f), _np(p.zeta_f)
-    m_n = np.asarray(_path_mass(p, jnp.linspace(0.0, t_final, 33)))
-    for m in (float(m_n.min()), float(m_n.max())):
-        quartic = [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c, (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
+    ratio = 1.0 - one_minus_r  # k_e / k_e_hat
+    for m, m_h in ends():
+        quartic = [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c + w**2 * (m - ratio * m_h),
+                   (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
         for r in np.roots(quartic):
             out.append((complex(r), f"normal, in contact, force filter, m = {m:.3g} kg"))
         for r in np.roots([m, k_c, k_k]):
@@ -74,12 +108,12 @@ def _stable(lams, integrator, dt) -> bool:
     return bool(np.all(np.abs(amplification(integrator, z)) <= 1.0 + 1e-12))
 
 
-def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float = 10.0):
+def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float = 10.0, sampled: bool = False):
     """Largest stable step [s] and the mode that limits it, ``(dt_max, (lambda, label))``.
 
     Needs concrete, unbatched parameters.
     """
-    ms = modes(p, model, t_final)
+    ms = modes(p, model, t_final, sampled)
     # An unstable loop diverges at any step size; bound the step by the stable modes.
     ms = [m for m in ms if m[0].real <= 1e-9] or ms
     lams = np.array([m[0] for m in ms])

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_loop
+from . import _closed_loop, _sampled
 from ._closed_form import peak_rate, steady_state
 from ._environment import in_defect
 from ._integrators import INTEGRATORS
@@ -36,9 +36,11 @@ from ._rollout import (
     auto_dt,
     check_memory,
     check_workspace,
+    noise_without_key,
     plan_steps,
     seconds,
     settle_bands,
+    system,
 )
 from ._stability import max_stable_dt
 
@@ -132,7 +134,8 @@ def _acc_update(p, t, sig, acc: _Acc, t_window) -> _Acc:
     return jax.lax.cond(w, window, lambda a: a, acc)
 
 
-def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int):
+def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int, sampling=None,
+                  counts=None, key=None):
     """One run reduced on the fly: the accumulators of every step's signals, ``xi`` at the
     saved times, the divergence flag and time.
 
@@ -141,7 +144,8 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
     metrics read every step ``t_0 .. t_n`` at no extra right-hand side. A diverged run is
     not restarted (nothing differentiates a sweep): its metrics are set to NaN at the end,
     and no per-step select keeps the states that need no batching (the tangential loop)
-    from staying unbatched.
+    from staying unbatched. With ``sampling`` (the sampled controller) the signals of each
+    step are evaluated from its state before the step.
     """
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
@@ -151,14 +155,25 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
     horizon = n_seg * save_every * dt
     t_window = (1.0 - SETTLED_WINDOW) * horizon - 0.5 * dt
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
+    if sampling is None:
+        sig_fn = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
+
+        def advance(i, t, x):
+            dx, sig = rhs(p, t, x)
+            return step(f, t, x, dt, k1=dx, scan_stages=_closed_loop.SCAN_STAGES[model]), sig
+    else:
+        x0, adv, sig_fn = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
+                                 key=key)
+
+        def advance(i, t, x):
+            return adv(i, t, x), sig_fn(t, x)
 
     def one_step(carry, k):
         x, acc, bad, t_bad, xi_first, i = carry
         t = i.astype(dtype) * dt
-        dx, sig = rhs(p, t, x)
+        x_new, sig = advance(i, t, x)
         acc = _acc_update(p, t, sig, acc, t_window)
         xi_first = jnp.where(k == 0, sig["xi"], xi_first)  # xi at the segment's first step: a saved sample
-        x_new = step(f, t, x, dt, k1=dx, scan_stages=_closed_loop.SCAN_STAGES[model])
         newly = ~_healthy(x_new) & ~bad
         t_bad = jnp.where(newly, t + dt, t_bad)
         return (x_new, acc, bad | newly, t_bad, xi_first, i + 1), None
@@ -167,21 +182,23 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
         carry, _ = jax.lax.scan(one_step, carry, jnp.arange(save_every))
         return carry, carry[4]
 
-    sig0 = rhs(p, jnp.zeros((), dtype), x0)[1]
-    init = (x0, _acc_init(sig0), jnp.array(False), jnp.array(jnp.inf, dtype), sig0["xi"],
+    sig0 = sig_fn(jnp.zeros((), dtype), x0)
+    bad0 = noise_without_key(p, sampling)
+    init = (x0, _acc_init(sig0), bad0, jnp.where(bad0, 0.0, jnp.inf).astype(dtype), sig0["xi"],
             jnp.array(0, jnp.int32))
     (x_end, acc, bad, t_bad, _, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
-    sig_end = rhs(p, horizon, x_end)[1]
+    sig_end = sig_fn(horizon, x_end)
     acc = _acc_update(p, horizon, sig_end, acc, t_window)
     xi = jnp.concatenate([xi_saved, sig_end["xi"][None]])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
     return ts, xi, sig_end, acc, bad, t_bad
 
 
-def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int) -> dict:
+def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int,
+                    sampling=None, counts=None, key=None) -> dict:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
-                                                 save_every=save_every)
+                                                 save_every=save_every, sampling=sampling, counts=counts, key=key)
     xi_end = xi[-1]
     # settling: from entering the defect until xi stays within 2 % of its total change
     i_enter = jnp.searchsorted(ts, acc.t_enter)
@@ -296,7 +313,7 @@ def _fixed(params: Params, axes: dict) -> dict:
     return out
 
 
-def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64):
+def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64, sampled=False):
     """The step: ``None`` picks one stable for every combination (linear bound); a given
     ``dt`` is checked against the same bound unless ``check`` is False.
 
@@ -317,7 +334,7 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64):
         p = _unflatten(params.profile, [vals[k] for k in ARRAY_FIELDS])
         if model == "full":
             check_workspace(p, t_final)
-        b = max_stable_dt(p, model, integrator, t_final)[0]
+        b = max_stable_dt(p, model, integrator, t_final, sampled)[0]
         if b < bound:
             bound, worst = b, {n: float(axes[n][i]) for n, i in zip(names, idx)}
     if dt is None:
@@ -344,6 +361,10 @@ def sweep(
     progress: bool | None = None,
     check_stability: bool = True,
     force: bool = False,
+    control_period: float | None = None,
+    sensor_period: float | None = None,
+    delay: int = 0,
+    key=None,
     _plan_only: bool = False,
 ) -> SweepResult:
     """Simulate every combination of ``grid`` and reduce each run to design metrics.
@@ -372,6 +393,10 @@ def sweep(
       progress: progress line on stderr (default: only on a terminal).
       check_stability: see ``dt``.
       force: with ``out``, recompute every chunk (the store is started afresh).
+      control_period, sensor_period, delay, key: the sampled controller, as in ``simulate``
+        (full model). One ``key`` serves every combination: each sees the same noise
+        samples (common random numbers, so that neighbouring gains are compared on the
+        same noise); for a Monte Carlo over keys, sweep once per key.
 
     Before any work the size of the job is estimated: a step count beyond what one
     run can take, more than ``MAX_SAMPLE_STEPS`` sample-steps, or a chunk that would
@@ -398,7 +423,8 @@ def sweep(
     fixed = _fixed(params, axes)
     shape = tuple(len(v) for v in axes.values())
     total = int(np.prod(shape))
-    dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability)
+    sampled = model == "full" and (control_period is not None or sensor_period is not None)
+    dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability, sampled=sampled)
     if t_final / dt > MAX_STEPS or total * t_final / dt > MAX_SAMPLE_STEPS:
         raise ValueError(
             f"this sweep would take {t_final / dt:.3g} steps (dt={dt:.3g} s) x {total:,} combinations = "
@@ -408,6 +434,13 @@ def sweep(
     n_steps = max(1, int(round(t_final / dt)))
     save_every = max(1, n_steps // min(int(n_save), n_steps))
     t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    noisy_grid = any(k in axes and np.any(axes[k] > 0) for k in ("sigma_F", "sigma_q"))
+    sampling = _sampled.plan(params.replace(sigma_F=1.0) if noisy_grid else params, model, dt, t_final,
+                             control_period, sensor_period, delay, key)
+    board = {} if sampling is None else dict(
+        sampling=sampling.static(), counts=(sampling.n_control, sampling.n_sensor),
+        key=None if not sampling.noisy else tuple(int(v) for v in np.asarray(
+            jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key)))
     devices = list(jax.local_devices()) if devices is None else list(devices)
     n_dev = len(devices)
     if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) < 1):
@@ -431,6 +464,8 @@ def sweep(
     identity = dict(
         format=FORMAT, model=model, integrator=integrator, t_final=t_final, dt=dt, n_seg=n_seg,
         save_every=save_every, chunk_size=chunk, dtype=dtype, profile=params.profile,
+        board=None if sampling is None else dict(control_steps=sampling.n_control, sensor_steps=sampling.n_sensor,
+                                                 delay=sampling.delay, key=board["key"]),
         grid={k: {"values": v.tolist(), "unit": UNITS[k]} for k, v in axes.items()},
         fixed={k: {"value": v, "unit": UNITS[k]} for k, v in fixed.items()},
         code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
@@ -449,7 +484,7 @@ def sweep(
     mesh_idx = np.indices(shape).reshape(len(shape), -1)
     columns_all = {k: axes[k][mesh_idx[i]] for i, k in enumerate(axes)}
     batched_fn = _compiled_metrics(params, tuple(axes), tuple(devices), tile, model=model, integrator=integrator,
-                                   dt=dt, n_seg=n_seg, save_every=save_every)
+                                   dt=dt, n_seg=n_seg, save_every=save_every, **board)
     sharding = None
     if n_dev > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
@@ -543,9 +578,15 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
     if key not in _COMPILED:
         consts = {k: getattr(params, k) for k in ARRAY_FIELDS if k not in swept}
 
+        kw = dict(static)
+        if kw.get("counts") is not None:
+            kw["counts"] = jnp.array(kw["counts"], jnp.int32)
+        if kw.get("key") is not None:
+            kw["key"] = jnp.array(kw["key"], jnp.uint32)
+
         def one(cols):
             p = _unflatten(params.profile, [cols[k] if k in cols else consts[k] for k in ARRAY_FIELDS])
-            return rollout_metrics(p, **static)
+            return rollout_metrics(p, **kw)
 
         def local(cols):
             n = next(iter(cols.values())).shape[0]

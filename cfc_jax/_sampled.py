@@ -1,0 +1,228 @@
+r"""Sampled-data control: the controller of section 5.2 as it runs on a controller board.
+
+The article's conclusion: the control "calculated at 1 kHz and the measurement performed at
+10 kHz are standard solutions", the second derivative of the measured force "must be
+filtered", and the measurement and control elements of Fig 13 add delays. Here:
+
+- **Sensors** sample ``q``, ``q'`` and the normal force every ``sensor_period``; white
+  Gaussian noise of standard deviation ``Params.sigma_q`` [rad] is added to each joint angle
+  and ``Params.sigma_F`` [N] to the force (velocities are sampled without noise).
+- **Estimator**: the derivatives ``F_en'``, ``F_en''`` come from the same second-order
+  state-variable filter as in the continuous model, ``F_f'' = w_f^2 (F - F_f) - 2 zeta_f w_f
+  F_f'``, discretized exactly for a piecewise-constant input (zero-order hold over a sensor
+  period): ``z_{k+1} = Phi z_k + Gamma F_k`` with ``[Phi Gamma] = expm([[A, B], [0, 0]] T)``.
+  Why this one: it tends to the continuous controller as the period shrinks (so sampled and
+  continuous runs can be compared, and converge), it is stable for any ``w_f T`` (Euler or
+  Tustin versions of a 2000 rad/s filter are not, or warp it, at 1 kHz), it gives both
+  derivatives at every sample without an algebraic loop, and its bandwidth ``w_f`` is a
+  ``Params`` leaf (swept, optimized) with one damping ``zeta_f``. A Savitzky-Golay window
+  delays by half its length and a tracking differentiator has a nonlinear gain that
+  neither the linear analysis nor the closed forms can follow.
+- **Delay**: the controller uses the sample taken ``delay`` sensor periods ago.
+- **Control**: every ``control_period`` the law of ``cfc_jax._closed_loop.control_law`` is
+  evaluated from the latest (delayed) sample, and its torques are held (zero-order hold)
+  until the next period. The plant, eq (1), is integrated with step ``dt`` in between.
+
+Both periods are whole multiples of ``dt``. The counters are unbatched, so under ``vmap``
+the sampling and control instants stay real branches.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _manipulator as man
+from ._closed_loop import (
+    Control,
+    Measurement,
+    arm_acceleration,
+    contact_at,
+    control_law,
+    force_filter_ddot,
+    initial_state,
+    plant_signals,
+)
+from ._integrators import INTEGRATORS
+from ._params import Params, _is_concrete
+
+
+class Sampling(NamedTuple):
+    """The board's settings. ``delay`` and ``noisy`` decide the program (static); the
+    periods are runtime values (``counts``), so one compiled program runs every rate."""
+
+    n_control: int  # integration steps per control period
+    n_sensor: int  # integration steps per sensor period
+    delay: int  # sensor periods the controller's measurements are held back
+    noisy: bool  # a random key is given: noise is drawn
+
+    def static(self) -> Sampling:
+        """The part that decides the program (the periods zeroed)."""
+        return self._replace(n_control=0, n_sensor=0)
+
+    def counts(self):
+        """``int32 (2,)``: steps per control period, per sensor period."""
+        return jnp.array([self.n_control, self.n_sensor], jnp.int32)
+
+
+class ArmState(NamedTuple):
+    q1: object  # () joint angle [rad], absolute
+    q2: object  # () [rad]
+    w1: object  # () joint rate [rad/s]
+    w2: object  # () [rad/s]
+
+
+class BoardState(NamedTuple):
+    """Plant, estimator, measurements in flight and the held control."""
+
+    q1: object  # () [rad]
+    q2: object  # () [rad]
+    w1: object  # () [rad/s]
+    w2: object  # () [rad/s]
+    F_f: object  # () estimator state: filtered force [N]
+    F_f_dot: object  # () its rate [N/s]
+    buf: object  # (delay + 1, 7) samples in flight, oldest first: the fields of Measurement
+    held: Control  # the torques (and their record) held since the last control instant
+
+
+def _whole(name: str, period, dt: float) -> int:
+    try:
+        v = float(period)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number of seconds or None, got {period!r}.") from None
+    if isinstance(period, bool) or not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive number of seconds or None, got {period!r}.")
+    n = round(v / dt)
+    if n < 1 or abs(n * dt - v) > 1e-9 * v:
+        raise ValueError(f"{name}={v:g} s is not a whole multiple of dt={dt:g} s ({v / dt:.4g} steps); "
+                         f"give a multiple of dt, or a dt that divides it.")
+    return int(n)
+
+
+def is_key(key) -> bool:
+    """One ``jax.random`` key: a typed key of shape ``()``, or raw ``uint32`` key data ``(2,)``."""
+    dtype, shape = getattr(key, "dtype", None), getattr(key, "shape", None)
+    if dtype is None:
+        return False
+    if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        return shape == ()
+    return dtype == jnp.uint32 and shape == (2,)
+
+
+def _noisy_params(p: Params) -> bool:
+    return any(_is_concrete(v) and np.any(np.asarray(v) > 0) for v in (p.sigma_F, p.sigma_q))
+
+
+def plan(p: Params, model: str, dt: float, t_final: float, control_period=None, sensor_period=None, delay=0,
+         key=None) -> Sampling | None:
+    """Validate the board's settings; ``None`` for the continuous controller.
+
+    ``sensor_period=None`` with a ``control_period``: the sensors sample every ``dt``.
+    ``control_period=None`` with a ``sensor_period``: the control is computed at every sample.
+    """
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
+        raise ValueError(f"delay counts whole sensor periods: a whole number >= 0, got {delay!r}.")
+    if key is not None and not is_key(key):
+        raise ValueError(f"key must be one jax.random key (jax.random.key(0)), got {key!r}.")
+    if control_period is None and sensor_period is None:
+        if delay:
+            raise ValueError("delay counts sensor periods: give sensor_period (e.g. sensor_period=1e-4) with it.")
+        if key is not None or _noisy_params(p):
+            raise ValueError("noise is drawn per sensor sample: give sensor_period (e.g. 1e-4) and a key "
+                             "(jax.random.key(0)) for sigma_F, sigma_q > 0.")
+        return None
+    if model != "full":
+        raise ValueError(f"sampled control, delay and noise run on model='full'; the {model} model is the "
+                         "continuous exact-cancellation limit (section 4).")
+    n_s = 1 if sensor_period is None else _whole("sensor_period", sensor_period, dt)
+    n_c = n_s if control_period is None else _whole("control_period", control_period, dt)
+    if delay * n_s * dt >= t_final:
+        raise ValueError(f"delay={delay} sensor periods ({delay * n_s * dt:g} s) is not shorter than the run "
+                         f"(t_final={t_final:g} s).")
+    if key is None and _noisy_params(p):
+        raise ValueError("a noisy run (sigma_F or sigma_q > 0) needs a key: simulate(..., key=jax.random.key(0)); "
+                         "the same key repeats the run bit for bit.")
+    return Sampling(n_c, n_s, int(delay), key is not None)
+
+
+def estimator_matrices(p: Params, period):
+    """``(Phi (2, 2), Gamma (2,))``: the force filter over one sensor period ``period`` [s]
+    with the input held, exact (matrix exponential of the augmented system)."""
+    w, z = p.w_f, p.zeta_f
+    zero = jnp.zeros_like(w)
+    aug = jnp.stack([
+        jnp.stack([zero, 1.0 + zero, zero]),
+        jnp.stack([-w * w, -2.0 * z * w, w * w]),
+        jnp.stack([zero, zero, zero]),
+    ]) * period
+    e = jax.scipy.linalg.expm(aug)
+    return e[:2, :2], e[:2, 2]
+
+
+def _measurement_vector(m: Measurement):
+    return jnp.stack(list(m))
+
+
+def initial(p: Params, s: Sampling) -> BoardState:
+    """At rest on the path (``initial_state``), the estimator at the measured force, the
+    buffer full of that first (noise-free) sample, the control of that sample."""
+    x = initial_state(p, "full")
+    tr = man.trig(x.q1, x.q2)
+    F_en = contact_at(p, tr, x.w1, x.w2)[5]
+    m = Measurement(x.q1, x.q2, x.w1, x.w2, F_en, x.F_f_dot, force_filter_ddot(p, F_en, x.F_f, x.F_f_dot))
+    held = control_law(p, jnp.zeros_like(x.q1), m, tr)
+    buf = jnp.tile(_measurement_vector(m)[None], (s.delay + 1, 1))
+    return BoardState(x.q1, x.q2, x.w1, x.w2, x.F_f, x.F_f_dot, buf, held)
+
+
+def stepper(p: Params, s: Sampling, counts, dt, integrator: str, key=None):
+    """``advance(i, t, x) -> x``: integration step ``i`` (at time ``t``) of the board and plant;
+    ``counts = (n_control, n_sensor)`` (``Sampling.counts``, traced or not)."""
+    n_control, n_sensor = counts[0], counts[1]
+    Phi, Gam = estimator_matrices(p, n_sensor.astype(jnp.result_type(float)) * dt)
+    step = INTEGRATORS[integrator]
+    if key is not None and not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+
+    def measure(i, x: BoardState) -> BoardState:
+        tr = man.trig(x.q1, x.q2)
+        F_en = contact_at(p, tr, x.w1, x.w2)[5]
+        q1, q2 = x.q1, x.q2
+        if s.noisy:
+            n = jax.random.normal(jax.random.fold_in(key, i), (3,), dtype=jnp.result_type(float))
+            q1, q2, F_en = q1 + p.sigma_q * n[0], q2 + p.sigma_q * n[1], F_en + p.sigma_F * n[2]
+        m = Measurement(q1, q2, x.w1, x.w2, F_en, x.F_f_dot, force_filter_ddot(p, F_en, x.F_f, x.F_f_dot))
+        F_f = Phi[0, 0] * x.F_f + Phi[0, 1] * x.F_f_dot + Gam[0] * F_en
+        F_f_dot = Phi[1, 0] * x.F_f + Phi[1, 1] * x.F_f_dot + Gam[1] * F_en
+        buf = jnp.concatenate([x.buf[1:], _measurement_vector(m)[None]])
+        return x._replace(F_f=F_f, F_f_dot=F_f_dot, buf=buf)
+
+    def control(t, x: BoardState) -> BoardState:
+        m = Measurement(*x.buf[0])
+        return x._replace(held=control_law(p, t, m, man.trig(m.q1, m.q2)))
+
+    def advance(i, t, x: BoardState) -> BoardState:
+        x = jax.lax.cond(i % n_sensor == 0, measure, lambda i, x: x, i, x)
+        x = jax.lax.cond(i % n_control == 0, control, lambda t, x: x, t, x)
+        u1, u2 = x.held.u1, x.held.u2
+
+        def f(tt, a: ArmState):
+            tr = man.trig_isolated(a.q1, a.q2, tt)
+            _, _, _, _, _, _, lam_tau, lam_n = contact_at(p, tr, a.w1, a.w2)
+            dw1, dw2 = arm_acceleration(p, tr, a.w1, a.w2, u1, u2, lam_tau, lam_n)
+            return ArmState(a.w1, a.w2, dw1, dw2)
+
+        a = step(f, t, ArmState(x.q1, x.q2, x.w1, x.w2), dt, scan_stages=True)
+        return x._replace(q1=a.q1, q2=a.q2, w1=a.w1, w2=a.w2)
+
+    return advance
+
+
+def signals(p: Params, t, x: BoardState) -> dict:
+    """The signals of ``Rollout``: the true plant, and the control held at ``t``."""
+    tr = man.trig(x.q1, x.q2)
+    return plant_signals(p, t, tr, x, x.held, contact_at(p, tr, x.w1, x.w2))

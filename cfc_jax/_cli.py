@@ -153,7 +153,7 @@ def _simulate_models(args, raw, scn) -> tuple:
 def _precheck(args, raw, scn) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
     from ._rollout import check_workspace, plan_steps, resolve_dt
-    from ._scenario import build_params
+    from ._scenario import board_kwargs, build_params
 
     p = build_params(scn)
     if args.command == "sweep" and not scn["grid"]:
@@ -163,8 +163,14 @@ def _precheck(args, raw, scn) -> None:
     models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
     if args.command == "simulate":
         for m in models:  # raises ValueError naming the stability bound
-            dt = resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True)
-            _, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
+            board = board_kwargs(scn) if m == "full" or scn["model"] != "both" else {}
+            sampled = m == "full" and ("control_period" in board or "sensor_period" in board)
+            dt = resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True, sampled)
+            t_final, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
+            from ._sampled import plan
+
+            plan(p, m, dt, t_final, board.get("control_period"), board.get("sensor_period"), board.get("delay", 0),
+                 board.get("key"))
             from ._rollout import check_memory
 
             check_memory((n_steps + 1) * 26 * 8 * 2, "the saved samples", "use a larger dt or a shorter t_final")
@@ -177,7 +183,7 @@ def _precheck(args, raw, scn) -> None:
 
         sweep(p, {k: np.asarray(v) for k, v in scn["grid"].items()}, model=scn["model"], t_final=scn["t_final"],
               dt=scn.get("dt"), chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
-              integrator=scn["integrator"], _plan_only=True)
+              integrator=scn["integrator"], _plan_only=True, **board_kwargs(scn))
     if args.command == "optimize":
         optimize_cmd(args, raw, scn, plan_only=True)
 
@@ -210,7 +216,7 @@ def simulate_cmd(args, raw, scn) -> dict:
     import cfc_jax
 
     from ._plots import fig14
-    from ._scenario import build_params
+    from ._scenario import board_kwargs, build_params
 
     p = build_params(scn)
     models = _simulate_models(args, raw, scn)
@@ -219,8 +225,11 @@ def simulate_cmd(args, raw, scn) -> dict:
     t_end = scn["t_final"]
     for m in models:
         t0 = time.perf_counter()
+        # with model = "both" the board settings go to the full model (the reduced one is
+        # the continuous limit)
+        board = board_kwargs(scn) if m == "full" or scn["model"] != "both" else {}
         r = cfc_jax.simulate(p, model=m, t_final=t_end, dt=scn.get("dt", "auto"), integrator=scn["integrator"],
-                             save_every=None)
+                             save_every=None, **board)
         jax.block_until_ready(r)
         runs[m] = r
         bad_t = float(r.t_diverged)
@@ -299,13 +308,14 @@ def sweep_cmd(args, raw, scn) -> dict:
 
     import cfc_jax
 
-    from ._scenario import build_params
+    from ._scenario import board_kwargs, build_params
 
     p = build_params(scn)
     grid = {k: np.asarray(v) for k, v in scn["grid"].items()}
     res = cfc_jax.sweep(p, grid, model=scn["model"], t_final=scn["t_final"], dt=scn.get("dt"),
                         chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
-                        progress=None if not args.quiet else False, integrator=scn["integrator"])
+                        progress=None if not args.quiet else False, integrator=scn["integrator"],
+                        **board_kwargs(scn))
     names = list(grid)
     idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
     plot = os.path.join(args.out, "xi_ss.png")
@@ -348,7 +358,7 @@ def optimize_cmd(args, raw, scn, plan_only: bool = False) -> dict:
 
     import cfc_jax
 
-    from ._scenario import build_params
+    from ._scenario import board_kwargs, build_params
 
     o = scn["optimize"]
     gains = tuple(o.get("gains", ["k_k", "k_c"]))
@@ -362,7 +372,13 @@ def optimize_cmd(args, raw, scn, plan_only: bool = False) -> dict:
     def record(k, loss, g):
         history.append({"step": k + 1, "loss": loss, **g})
 
-    res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=steps,
+    board = board_kwargs(scn)
+    key = board.pop("key", None)
+    if key is not None:  # the expected cost over n_keys noise keys drawn from the seed
+        import jax
+
+        board["keys"] = jax.random.split(key, int(o.get("n_keys", 4)))
+    res = cfc_jax.optimize_gains(p, cost, gains=gains, model=scn["model"], scenarios=scenarios, steps=steps, **board,
                                  t_final=scn["t_final"], dt=scn.get("dt", "auto"), aggregate=o.get("aggregate", "mean"),
                                  progress=None if not args.quiet else False, callback=record,
                                  checkpoint=os.path.join(args.out, "optimize_checkpoint.npz") if not plan_only else None,

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import _sampled
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
@@ -173,21 +174,27 @@ def _check_names(names, what):
             raise ValueError(f"{what} names an unknown field {g!r}." + suggest(g, ARRAY_FIELDS))
 
 
-def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None):
+def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None, board=()):
     """``loss(log_gains, exclude, params, scenarios, cost) -> (objective, (aggregate,
     scenario_losses, diverged))``, pure and differentiable. Parameters, scenario values and
     (for a ``TrackingCost``) the cost's weights are arguments, so one compiled program
     serves every call of the same structure. ``objective`` is the aggregate over the
     healthy scenarios, or ``inf`` while a scenario not in ``exclude`` ``(S,)`` diverges.
-    A ``cost`` given here (any callable) is closed over instead of passed."""
+    A ``cost`` given here (any callable) is closed over instead of passed. ``board``: the
+    sampled controller's settings ``((name, value), ...)`` for ``simulate``; a scenario column
+    ``"_key"`` (raw key data) is the noise key of each scenario."""
     fixed_cost = cost
+    board = dict(board)
 
     def loss(log_g, exclude, params, scen, cost):
         cost = fixed_cost if fixed_cost is not None else cost
 
         def one(sc):
+            sc = dict(sc)
+            key = sc.pop("_key", None)
             q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
-            r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False)
+            r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
+                         key=key, **board)
             c = cost(r)
             return jnp.where(r.diverged, 0.0, c), r.diverged
 
@@ -243,14 +250,14 @@ def _forward_value(loss, x, *args):
     return f(x)
 
 
-def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost):
+def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=()):
     """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
     optimization rerun with other parameter values, scenario values or tracking weights
     (or resumed from its checkpoint) compiles nothing."""
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
-                     cost=None if isinstance(cost, TrackingCost) else cost)
+                     cost=None if isinstance(cost, TrackingCost) else cost, board=board)
     if mode == "reverse":
         vg = jax.value_and_grad(loss, has_aux=True)
 
@@ -282,6 +289,19 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
     _PROGRAMS[key] = (loss, probe, step)
     return _PROGRAMS[key]
+
+
+def _check_keys(keys):
+    """``(K, 2)`` uint32 key data, or ``None``."""
+    if keys is None:
+        return None
+    if hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        keys = jax.random.key_data(keys)
+    a = np.asarray(keys)
+    if a.dtype != np.uint32 or a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1:
+        raise ValueError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
+                         f"got an array of {a.dtype} {a.shape}.")
+    return a
 
 
 def _n_scenarios(scenarios) -> int:
@@ -343,7 +363,7 @@ def _fingerprint(fn) -> str:
 
 
 def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode, bounds,
-              opt, state_def) -> str:
+              opt, state_def, board=()) -> str:
     if isinstance(cost, TrackingCost):
         cost_id = ["tracking_cost"] + [None if v is None else float(v) for v in jax.tree_util.tree_leaves(
             cost, is_leaf=lambda x: x is None)]
@@ -354,7 +374,7 @@ def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, ag
                  t_final=t_final, dt=dt, save_every=save_every, aggregate=aggregate, cvar_alpha=float(cvar_alpha),
                  mode=mode, bounds={k: list(v) for k, v in sorted(bounds.items())},
                  optimizer=["default" if opt is _DEFAULT_OPT else _fingerprint(opt.update), state_def],
-                 dtype=str(jnp.result_type(float)), code=code_version())
+                 dtype=str(jnp.result_type(float)), code=code_version(), board=[list(b) for b in board])
     ident["code"] = {k: v for k, v in ident["code"].items() if k != "commit"}
     return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -396,6 +416,10 @@ def optimize_gains(
     progress: bool | None = None,
     callback: Callable[[int, float, dict], Any] | None = None,
     checkpoint: str | None = None,
+    control_period: float | None = None,
+    sensor_period: float | None = None,
+    delay: int = 0,
+    keys=None,
     _plan_only: bool = False,
 ) -> OptimizeResult:
     """Minimize ``cost(simulate(params with gains))`` over ``gains`` by gradient descent.
@@ -440,6 +464,13 @@ def optimize_gains(
         weights or cost code, optimizer kind, package code) or a damaged one is refused,
         naming it. Not detected: another optimizer of the same kind with other
         hyperparameters (an optax closure has no stable identity): use a new path.
+      control_period, sensor_period, delay: the sampled controller, as in ``simulate``
+        (full model).
+      keys: ``(K,)`` ``jax.random`` keys (or raw key data ``(K, 2)``) for the measurement
+        noise (``sigma_F``, ``sigma_q``): every scenario runs with each key, and the loss
+        aggregates the ``S x K`` runs (``"mean"``: the expected cost over the noise, estimated
+        on fixed keys, so that the gradient is that of one deterministic function).
+        ``scenario_losses`` and ``diverged`` are then ``(S x K,)``, scenario-major.
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
@@ -468,15 +499,27 @@ def optimize_gains(
         if not np.any(np.asarray(cost.window_mask(ts))):
             raise ValueError(f"the cost window t in [{cost.t_start:g}, {cost.t_end if cost.t_end is not None else t_final:g}]"
                              f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
+    board = tuple((k, v) for k, v in (("control_period", control_period), ("sensor_period", sensor_period),
+                                      ("delay", delay)) if v is not None and (k != "delay" or v != 0))
+    key_data = _check_keys(keys)
+    _sampled.plan(params, model, dt, t_final, control_period, sensor_period, delay,
+                  None if key_data is None else key_data[0])
     n_scen = _n_scenarios(scenarios)
     scen_params = [params.replace(**{k: float(v[i]) for k, v in scenarios.items()}) for i in range(n_scen)]
+    if key_data is not None:
+        # every scenario with every key, scenario-major
+        n_k = len(key_data)
+        scen_params = [q for q in scen_params for _ in range(n_k)]
+        scenarios = {k: np.repeat(v, n_k) for k, v in scenarios.items()}
+        scenarios["_key"] = np.tile(key_data, (n_scen, 1))
+        n_scen *= n_k
 
     def check_stable(gvals, skip=()) -> str | None:
         for i, q in enumerate(scen_params):
             if i in skip:
                 continue
             q = q.replace(**dict(zip(gains, (float(v) for v in gvals))))
-            bound = max_stable_dt(q, model, "rk4", t_final)[0]
+            bound = max_stable_dt(q, model, "rk4", t_final, bool(board) and model == "full")[0]
             if dt > bound:
                 where = f" in scenario {i}" if scenarios else ""
                 gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))
@@ -515,10 +558,10 @@ def optimize_gains(
     cost_arg = cost if isinstance(cost, TrackingCost) else None
     cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
-           tuple(scen_j), n_scen, str(jnp.result_type(float)))
+           tuple(scen_j), n_scen, str(jnp.result_type(float)), board)
     try:
         loss, probe, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
-                                      cost)
+                                      cost, board)
     except TypeError as e:  # the compiled programs are cached by structure: the key must hash
         raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
     args = (params, scen_j, cost_arg)
@@ -549,7 +592,7 @@ def optimize_gains(
     exclude = exclude | jnp.asarray(div0)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,
-                      bounds, opt, str(treedef))
+                      bounds, opt, str(treedef), board)
     losses, hist = [], []  # the aggregate over healthy scenarios at each step's start, and its gains
     done = 0
     if checkpoint is not None and os.path.exists(checkpoint):

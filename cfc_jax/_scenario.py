@@ -45,9 +45,11 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str}
+TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str,
+       # the controller on a board (full model; cfc_jax.simulate's settings of the same names)
+       "control_period": float, "sensor_period": float, "delay": int, "seed": int}
 OPTIMIZE = {"gains": list, "w_F": float, "w_xi": float, "w_u": float, "t_start": float, "steps": int,
-            "aggregate": str, "scenarios": dict}
+            "aggregate": str, "scenarios": dict, "n_keys": int}
 SECTIONS = ("params", "grid", "optimize")
 
 
@@ -158,6 +160,9 @@ def resolve(raw: dict) -> dict:
                 v = float(v)
                 if not math.isfinite(v) or v <= 0:
                     raise ScenarioError(f"{k} must be a positive finite number of seconds, got {v!r}.")
+            elif typ is int:
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise ScenarioError(f"{k} must be a whole number >= 0, got {v!r}.")
             elif not isinstance(v, str):
                 raise ScenarioError(f"{k} must be a string, got {v!r}.")
             scn[k] = v
@@ -221,6 +226,21 @@ def resolve(raw: dict) -> dict:
         raise ScenarioError(f"optimize.scenarios lists must have one length, got lengths {sorted(sizes)}.")
     scn["optimize"] = opt
     return scn
+
+
+def board_kwargs(scn: dict, model: str | None = None) -> dict:
+    """``simulate``'s board settings from a scenario (empty for the continuous controller or a
+    model other than ``"full"`` when ``model`` is given): ``control_period``, ``sensor_period``,
+    ``delay`` and, for a noisy run, ``key = jax.random.key(seed)`` (seed 0 by default)."""
+    kw = {k: scn[k] for k in ("control_period", "sensor_period", "delay") if k in scn}
+    p = build_params(scn)
+    if float(p.sigma_F) > 0 or float(p.sigma_q) > 0:
+        import jax
+
+        kw["key"] = jax.random.key(int(scn.get("seed", 0)))
+    if model is not None and model != "full" and not kw:
+        return {}
+    return kw
 
 
 def build_params(scn: dict) -> Params:

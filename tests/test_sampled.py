@@ -192,3 +192,55 @@ def test_noise_and_models_are_refused_with_one_line():
     r = jax.vmap(lambda s: cfc_jax.simulate(_rest(w_f=500.0).replace(sigma_F=s), **RUN, sensor_period=1e-4))(
         jnp.array([0.0, 0.05]))
     assert not bool(r.diverged[0]) and bool(r.diverged[1]) and float(r.t_diverged[1]) == 0.0
+
+
+def test_sweep_runs_the_board_and_agrees_with_simulate():
+    p = _rest()
+    board = dict(control_period=1e-3, sensor_period=1e-4)
+    w = np.array([300.0, 600.0])
+    res = cfc_jax.sweep(p, {"w_f": w}, model="full", t_final=0.5, dt=1e-4, n_save=50, progress=False, **board)
+    for i, wf in enumerate(w):
+        r = cfc_jax.simulate(p.replace(w_f=float(wf)), **RUN, **board)
+        np.testing.assert_allclose(res.F_err_ss[i], float(r.F_err[-1]), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(res.xi_ss[i], float(r.xi[-1]), rtol=1e-9, atol=1e-15)
+    assert res.info["board"]["control_steps"] == 10 and res.info["board"]["sensor_steps"] == 1
+    with pytest.raises(ValueError, match="needs a key"):
+        cfc_jax.sweep(p, {"sigma_F": np.array([0.0, 0.05])}, model="full", t_final=0.5, dt=1e-4, **board)
+
+
+def test_cli_runs_the_board_from_set(tmp_path):
+    from cfc_jax._cli import main
+
+    out = tmp_path / "run"
+    rc = main(["simulate", "--out", str(out), "--quiet", "--set", "model=full", "--set", "t_final=0.5",
+               "--set", "control_period=1e-3", "--set", "sensor_period=1e-4", "--set", "w_f=500",
+               "--set", "sigma_F=0.05", "--set", "seed=3", "--set", "profile=uniform"])
+    assert rc == 0
+    import json
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scenario"]["control_period"] == 1e-3 and s["scenario"]["seed"] == 3
+    r = cfc_jax.simulate(_rest(w_f=500.0, sigma_F=0.05), model="full", t_final=0.5, dt=1e-4,
+                         control_period=1e-3, sensor_period=1e-4, key=jax.random.key(3))
+    np.testing.assert_allclose(s["full"]["end_steady"]["F_en"],
+                               float(np.mean(np.asarray(r.F_en)[np.asarray(r.t) >= 0.45 - 1e-9])), rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys():
+    p = cfc_jax.paper_params(w_f=500.0, sigma_F=0.05, t_c1=0.0, x_defect=0.225)
+    cost = cfc_jax.tracking_cost(w_F=1.0, w_xi=1e4)
+    scen = {"k_e_error": np.array([-0.1, 0.2])}
+    board = dict(control_period=1e-3, sensor_period=1e-4)
+    kw = dict(model="full", t_final=0.3, save_every=10)
+    res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c", "w_f"), scenarios=scen, steps=2,
+                                 keys=jax.random.split(jax.random.key(0), 2), progress=False, **kw, **board)
+    assert res.scenario_losses.shape == (4,) and res.loss_history[-1] < res.loss_history[0]
+    held = jax.random.split(jax.random.key(99), 4)
+
+    def expected(q):
+        c = [jax.vmap(lambda k: cost(cfc_jax.simulate(q.replace(k_e_error=e), key=k, **kw, **board)))(held)
+             for e in scen["k_e_error"]]
+        return float(np.mean(np.asarray(c)))
+
+    assert expected(res.params) < expected(p)

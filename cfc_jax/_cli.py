@@ -411,6 +411,7 @@ FIGURE_SCRIPTS = [
     ("fig5_7_surfaces.py", "fig5_7", "Figs 5-7: steady position/force error surfaces, simulated vs closed form"),
     ("stability_map.py", "stability", "Stability map of the full model over (k_k, k_c, k_FV)"),
     ("optimize_gains.py", "optimize", "Gain optimization: paper case, robust case, Pareto front over Fig 7"),
+    ("controller_board.py", "board", "The controller on a board: sampled control, noise, stiffness mismatch"),
 ]
 
 
@@ -436,7 +437,7 @@ def reproduce_cmd(args) -> dict:
         cmd = [sys.executable, os.path.join(scripts, script), "--out", out]
         if args.float32:
             cmd.append("--float32")
-        if script in ("fig5_7_surfaces.py", "stability_map.py", "optimize_gains.py"):
+        if script in ("fig5_7_surfaces.py", "stability_map.py", "optimize_gains.py", "controller_board.py"):
             cmd.append("--quiet")
         if not args.quiet:
             print(f"[reproduce] {what} ...", file=sys.stderr, flush=True)

@@ -50,6 +50,9 @@ class Rollout(NamedTuple):
     (``in_contact`` False). Those NaN are constants: no derivative flows through them,
     so any cost that masks them (``jnp.where``) has a finite gradient.
     A bounded run need not be at rest: ``cfc_jax.settled`` says whether it is.
+    ``xi`` is the controller's variable, ``c_n - F_end / k_e_hat``. With sampled control the
+    plant's signals are the true ones (``F_en`` is the force on the tool, not its noisy
+    sample) and ``U_n, U_v, U_F, u_m, F_et, u`` are the values held at that time.
     """
 
     t: jax.Array

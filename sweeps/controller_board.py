@@ -75,13 +75,12 @@ def fig14_board(cfc_jax, jax, jnp, args, out):
     return rows, path
 
 
-def rate_map(cfc_jax, jax, jnp, args, out):
+def rate_map(cfc_jax, jax, jnp, args, out, p, tag, title):
     import matplotlib.pyplot as plt
 
     rates = np.array(args.rates, float)  # control rates [Hz]
     w_fs = np.array(args.w_fs, float)
     noises = np.array(args.noises, float)
-    p = cfc_jax.paper_params()
     kw = dict(model="full", t_final=args.t_final, dt=1e-4, save_every=10)
     cont = jax.vmap(lambda w: cfc_jax.simulate(p.replace(w_f=w), **kw))(jnp.asarray(w_fs))
     dev = np.empty((len(noises), len(rates), len(w_fs)))
@@ -110,8 +109,9 @@ def rate_map(cfc_jax, jax, jnp, args, out):
         ax.set_ylabel("control rate [kHz] (sensors 10 kHz)")
         ax.set_title(f"max |F_en - continuous| [N], sigma_F = {s:g} N", fontsize=9)
     fig.colorbar(im, ax=axes[0, -1], label="log10 deviation [N]")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path = os.path.join(out, "rate_map.png")
+    path = os.path.join(out, f"rate_map_{tag}.png")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return dict(rates_Hz=rates.tolist(), w_f=w_fs.tolist(), sigma_F=noises.tolist(),
@@ -122,14 +122,14 @@ def mismatch_map(cfc_jax, jax, jnp, args, out):
     import matplotlib.pyplot as plt
 
     p = cfc_jax.paper_params(profile="uniform", h=-0.005)
-    errs_fine = np.linspace(-0.6, 1.0, args.n_fine)
+    errs_fine = np.linspace(-0.9, 2.0, args.n_fine)
     wf_fine = np.geomspace(100.0, 4000.0, args.n_fine)
 
     def unstable(q):
         return max(m[0].real for m in cfc_jax.modes(q, "full", t_final=10.0)) > 0
 
     lin = np.array([[unstable(p.replace(k_e_error=float(e), w_f=float(w))) for w in wf_fine] for e in errs_fine])
-    errs = np.linspace(-0.5, 1.0, args.n_coarse)
+    errs = np.linspace(-0.6, 2.0, args.n_coarse)
     wfs = np.geomspace(100.0, 4000.0, args.n_coarse)
     E, W = np.meshgrid(errs, wfs, indexing="ij")
     kw = dict(model="full", t_final=args.t_mismatch, dt=1e-4, save_every=10, check_stability=False)
@@ -177,7 +177,9 @@ def design(cfc_jax, jax, jnp, args, out):
     # a short run that reaches the cavity: the tool starts at once, 5 mm before the defect
     p = cfc_jax.paper_params(w_f=500.0, sigma_F=0.05, t_c1=0.0, x_defect=0.225)
     cost = cfc_jax.tracking_cost(w_F=1.0, w_xi=1e4)
-    scen = {"k_e_error": np.array([-0.1, 0.0, 0.2])}
+    # the stiffness known to +-20 %; designing on the +-10 % set left an optimum that 1 in 48
+    # held-out noisy runs (16 in 48 with 4 design keys) drove into divergence at -10 %
+    scen = {"k_e_error": np.array(args.k_e_errors, float)}
     board = dict(control_period=1e-3, sensor_period=1e-4)
     keys = jax.random.split(jax.random.key(0), args.n_keys)
     res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c", "w_f"), model="full", scenarios=scen,
@@ -194,14 +196,17 @@ def design(cfc_jax, jax, jnp, args, out):
             c = np.asarray(jax.vmap(cost)(r))
             costs.append(np.where(np.asarray(r.diverged), np.inf, c))
         c = np.concatenate(costs)
-        return float(np.mean(c)), float(np.std(c[np.isfinite(c)], ddof=1) / np.sqrt(np.isfinite(c).sum()))
+        ok = c[np.isfinite(c)]
+        se = float(np.std(ok, ddof=1) / np.sqrt(ok.size)) if ok.size > 1 else float("nan")
+        return float(np.mean(c)), se, int((~np.isfinite(c)).sum())
 
     base = expected(p)
     best = expected(res.params)
     paper = expected(p.replace(w_f=2000.0))
     return dict(start=dict(k_k=24000.0, k_c=500.0, w_f=500.0), gains=res.gains, loss_history=res.loss_history.tolist(),
                 held_out_keys=args.n_held, held_out_cost_start=base, held_out_cost_optimum=best,
-                held_out_cost_paper_w_f_2000=paper, beats_start=best[0] < base[0], steps=args.opt_steps,
+                held_out_cost_paper_w_f_2000=paper, beats_start=best[0] < base[0] and best[2] == 0,
+                steps=args.opt_steps, k_e_error_scenarios=list(args.k_e_errors), n_keys=args.n_keys,
                 wall_s=res.wall_s)
 
 
@@ -216,8 +221,10 @@ def main(argv=None):
     ap.add_argument("--n-fine", type=int, default=40, help="linear-analysis grid per axis of the mismatch map")
     ap.add_argument("--n-coarse", type=int, default=7, help="simulated grid per axis of the mismatch map")
     ap.add_argument("--t-mismatch", type=float, default=2.0, help="horizon of the mismatch runs [s]")
-    ap.add_argument("--opt-steps", type=int, default=8, help="optimizer steps of the gain design (0: skip it)")
-    ap.add_argument("--n-keys", type=int, default=4, help="noise keys the design averages over")
+    ap.add_argument("--opt-steps", type=int, default=6, help="optimizer steps of the gain design (0: skip it)")
+    ap.add_argument("--n-keys", type=int, default=8, help="noise keys the design averages over")
+    ap.add_argument("--k-e-errors", type=float, nargs="+", default=[-0.2, 0.0, 0.2],
+                    help="stiffness-estimate scenarios of the design")
     ap.add_argument("--n-held", type=int, default=16, help="held-out keys of the check")
     ap.add_argument("--t-design", type=float, default=1.0, help="horizon of the design runs [s]")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -235,8 +242,13 @@ def main(argv=None):
 
     say("Fig 14 on a board")
     rows, p14 = fig14_board(cfc_jax, jax, jnp, args, args.out)
-    say("deviation map over control rate x filter bandwidth x noise")
-    rmap, prate, dev = rate_map(cfc_jax, jax, jnp, args, args.out)
+    say("deviation maps over control rate x filter bandwidth x noise")
+    paper = cfc_jax.paper_params()
+    rmap, prate, dev = rate_map(cfc_jax, jax, jnp, args, args.out, paper, "paper",
+                                "section 5.2 gains (tangential k_V = 1: damping ratio 0.07)")
+    k_V = 2.0 * float(np.sqrt(float(paper.k_P)))
+    rmap_d, prate_d, dev_d = rate_map(cfc_jax, jax, jnp, args, args.out, paper.replace(k_V=k_V), "damped",
+                                      f"section 5.2 force gains, tangential loop critically damped (k_V = {k_V:.3g} 1/s)")
     say("stability map over k_e_error x filter bandwidth")
     mmap, pmis = mismatch_map(cfc_jax, jax, jnp, args, args.out)
     des = None
@@ -244,21 +256,34 @@ def main(argv=None):
         say("gain design under noise and mismatch")
         des = design(cfc_jax, jax, jnp, args, args.out)
 
-    # the verdict: at 1 kHz / 10 kHz, noiseless, which bandwidths keep the deviation below 1 % of |F_end|
+    # the verdict: at 1 kHz / 10 kHz, noiseless, which bandwidths keep the deviation within
+    # 1 % of |F_end| (0.1 N): "insignificant", fixed before looking at the maps
     rates, w_fs = rmap["rates_Hz"], rmap["w_f"]
     j1k = rates.index(1000.0) if 1000.0 in rates else None
-    ok_1k = [w for k, w in enumerate(w_fs) if j1k is not None and dev[0, j1k, k] < 0.1]
-    div_1k = [w for k, w in enumerate(w_fs) if j1k is not None and not np.isfinite(dev[0, j1k, k])]
+    band = 0.01 * abs(float(paper.F_end))
+
+    def at_1k(d, pred):
+        return [w for k, w in enumerate(w_fs) if j1k is not None and pred(d[0, j1k, k])]
+
+    ok_1k, div_1k = at_1k(dev, lambda v: v < band), at_1k(dev, lambda v: not np.isfinite(v))
+    ok_1k_d, div_1k_d = at_1k(dev_d, lambda v: v < band), at_1k(dev_d, lambda v: not np.isfinite(v))
+    best = {tag: {f"{w:g}": (None if not np.isfinite(v) else round(float(v), 4)) for w, v in zip(w_fs, d[0, j1k])}
+            for tag, d in (("paper", dev), ("damped", dev_d))} if j1k is not None else {}
     paper_board = [r for r in rows if r["w_f"] == 2000.0 and r["run"] == "1 kHz / 10 kHz"][0]
     narrow_board = [r for r in rows if r["w_f"] == args.w_f_narrow and r["run"] == "1 kHz / 10 kHz"][0]
     claim = {
         "w_f_2000_1kHz": paper_board,
         f"w_f_{args.w_f_narrow:g}_1kHz": narrow_board,
-        "w_f_within_0.1N_at_1kHz": ok_1k,
+        "band_N": band,
+        "w_f_within_band_at_1kHz": ok_1k,
         "w_f_diverging_at_1kHz": div_1k,
+        "damped_w_f_within_band_at_1kHz": ok_1k_d,
+        "damped_w_f_diverging_at_1kHz": div_1k_d,
+        "max_dF_en_at_1kHz_noiseless": best,
     }
-    summary = {"jax": jax.__version__, "fig14_board": rows, "rate_map": rmap, "mismatch_map": mmap, "design": des,
-               "claim": claim, "figures": [p14, prate, pmis], "wall_s": time.perf_counter() - t0}
+    summary = {"jax": jax.__version__, "fig14_board": rows, "rate_map": rmap, "rate_map_damped": rmap_d,
+               "mismatch_map": mmap, "design": des, "claim": claim, "figures": [p14, prate, prate_d, pmis],
+               "wall_s": time.perf_counter() - t0}
     write_json(os.path.join(args.out, "board.json"), summary)
 
     def fmt(r):
@@ -270,11 +295,16 @@ def main(argv=None):
     for r in rows:
         if "sigma_F" in r["run"]:
             print(f"board: w_f = {r['w_f']:g}, sigma_F = 0.05 N: {fmt(r)}")
-    print(f"board: at 1 kHz (noiseless) the deviation after the initial press stays below 0.1 N for w_f in {ok_1k} "
-          f"rad/s; diverges for {div_1k}")
+    for tag, ok, div in (("section 5.2 gains", ok_1k, div_1k), ("tangential loop damped", ok_1k_d, div_1k_d)):
+        devs = ", ".join(f"{w}: {v if v is not None else 'div'}" for w, v in best.get(
+            "paper" if tag.startswith("section") else "damped", {}).items())
+        print(f"board: 1 kHz, noiseless, {tag}: max |dF_en| after the press by w_f [N]: {devs}; within "
+              f"{band:g} N for w_f in {ok or 'none'}, diverges for {div or 'none'}")
     holds = bool(ok_1k) and not paper_board["diverged"]
     print("board: the article's claim " + ("holds for its gains" if holds else
-          f"does not hold with the default filter (w_f = 2000 rad/s): it holds only for w_f in {ok_1k} rad/s"))
+          f"does not hold for its gains with the default filter (w_f = 2000 rad/s diverges at 1 kHz); within "
+          f"{band:g} N at 1 kHz only for w_f in {ok_1k or 'none'} (article's tangential gains), "
+          f"{ok_1k_d or 'none'} (tangential loop damped)"))
     edge = mmap["smallest_stable_k_e_error"]
     print("board: smallest stable k_e_error (linear, continuous) by w_f [rad/s]: "
           + ", ".join(f"{w}: {e}" for w, e in edge.items())
@@ -283,9 +313,13 @@ def main(argv=None):
     if des is not None:
         g = des["gains"]
         print(f"board: design under noise and mismatch: k_k = {g['k_k']:.4g}, k_c = {g['k_c']:.4g}, w_f = {g['w_f']:.4g}; "
-              f"held-out cost {des['held_out_cost_optimum'][0]:.4g} +- {des['held_out_cost_optimum'][1]:.2g} against "
-              f"{des['held_out_cost_start'][0]:.4g} at the start (paper k_k, k_c, w_f = 500)")
-    say(f"wrote {', '.join([p14, prate, pmis])}")
+              f"on {des['held_out_keys']} held-out keys x {len(args.k_e_errors)} k_e_error scenarios the expected cost is "
+              f"{des['held_out_cost_optimum'][0]:.4g} +- {des['held_out_cost_optimum'][1]:.2g} "
+              f"({des['held_out_cost_optimum'][2]} diverged) against {des['held_out_cost_start'][0]:.4g} at the start "
+              f"(paper k_k, k_c with w_f = 500; {des['held_out_cost_start'][2]} diverged) and "
+              f"{des['held_out_cost_paper_w_f_2000'][0]:.4g} with the paper's gains and w_f = 2000 "
+              f"({des['held_out_cost_paper_w_f_2000'][2]} diverged)")
+    say(f"wrote {', '.join(summary['figures'])}")
     return 0
 
 

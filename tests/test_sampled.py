@@ -57,6 +57,21 @@ def test_sampled_run_converges_to_the_continuous_one_at_first_order():
     assert devs[0] < 0.05 * float(np.max(np.abs(ref)))
 
 
+def test_noisy_run_converges_to_the_noiseless_one_as_the_noise_vanishes():
+    # the same key, the noise scaled down: the deviation shrinks in proportion (a loop that
+    # stays in contact is linear in the measurement noise)
+    p = _rest(w_f=500.0, sigma_q=0.0)
+    kw = dict(RUN, control_period=1e-3, sensor_period=1e-4, key=jax.random.key(5))
+    sig = jnp.array([0.0, 0.04, 0.02, 0.01])
+    r = jax.vmap(lambda s: cfc_jax.simulate(p.replace(sigma_F=s), **kw))(sig)
+    assert not bool(np.any(np.asarray(r.diverged)))
+    quiet = cfc_jax.simulate(p, **{k: v for k, v in kw.items() if k != "key"})
+    np.testing.assert_allclose(np.asarray(r.F_en[0]), np.asarray(quiet.F_en), rtol=0, atol=1e-12)
+    dev = np.max(np.abs(np.asarray(r.F_en[1:]) - np.asarray(quiet.F_en)), axis=1)
+    rates = np.log2(dev[:-1] / dev[1:])
+    assert dev[0] > 1e-3 and np.all(np.abs(rates - 1.0) < 0.05), (dev, rates)
+
+
 def test_control_is_held_and_delayed_by_whole_periods():
     # k_FV = 0: U_n = k_FP (F_end - F_measured). Saved every control period, sample j holds
     # the control computed at t_{j-1} from the force measured `delay` periods before that.

@@ -18,7 +18,7 @@ def _run(script, *args):
 
 
 @pytest.mark.parametrize("script", ["fig5_7_surfaces.py", "fig10_12_case_studies.py", "fig14_full_model.py",
-                                    "stability_map.py", "optimize_gains.py"])
+                                    "stability_map.py", "optimize_gains.py", "controller_board.py"])
 def test_help(script):
     if not os.path.exists(os.path.join(ROOT, "sweeps", script)):
         pytest.skip(f"{script} not written yet")
@@ -70,3 +70,15 @@ def test_optimize_gains_tiny(tmp_path):
     s = json.loads((tmp_path / "optimize.json").read_text())
     assert s["paper_case"]["loss"] < s["paper_case"]["loss_start"]
     assert all(os.path.getsize(f) > 5000 for f in s["figures"])
+
+
+def test_controller_board_tiny(tmp_path):
+    out = _run("controller_board.py", "--out", str(tmp_path), "--t-final", "0.8", "--rates", "10000", "1000",
+               "--w-fs", "500", "2000", "--noises", "0", "--n-fine", "4", "--n-coarse", "2", "--t-mismatch", "0.2",
+               "--opt-steps", "0", "--quiet")
+    assert "the article's claim" in out
+    s = json.loads((tmp_path / "board.json").read_text())
+    assert all(os.path.getsize(f) > 5000 for f in s["figures"]) and len(s["figures"]) == 4
+    by = {(r["w_f"], r["run"]): r for r in s["fig14_board"]}
+    # the package's default filter does not survive 1 kHz control; the narrower one does
+    assert by[(2000.0, "1 kHz / 10 kHz")]["diverged"] and not by[(500.0, "1 kHz / 10 kHz")]["diverged"]

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from . import _manipulator as man
-from ._controller import combined_force_control, tangential_reference
+from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params, k_e_hat
 from ._trajectory import desired_force, desired_tangential
@@ -134,7 +134,24 @@ def control_law(p: Params, t, m: Measurement, tr: man.Trig) -> Control:
         u = M J^{-1}(eta - \dot J \hat{\dot q}) + C \hat{\dot q} + F + G + J^T F_C,
         \qquad F_C = [F_{et},\; U_F + F_{en}].
     """
-    a = man.controller_arm(p)
+    return torques(p, tr, m, control_terms(p, t, m, tr))
+
+
+class ControlTerms(NamedTuple):
+    """The parts of the control law that the torques are made of (scalars)."""
+
+    fc: ForceControl  # U_n, U_v, U_F [N]
+    F_et: object  # friction compensation [N]
+    FC_tau: object  # F_C, eq (25) with the reaction feed forward [N]
+    FC_n: object
+    r1: object  # J^-1 (beta - J' q_hat') [rad/s^2]
+    r2: object
+    qh1: object  # q_hat' = J^-1 v_hat [rad/s]
+    qh2: object
+
+
+def control_terms(p: Params, t, m: Measurement, tr: man.Trig) -> ControlTerms:
+    """Eqs (23)-(30) up to the model-based torques (see ``control_law``)."""
     k_hat = k_e_hat(p)
     pos_d, vel_d, acc_d = desired_tangential(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
@@ -153,6 +170,14 @@ def control_law(p: Params, t, m: Measurement, tr: man.Trig) -> Control:
     qh1, qh2 = man.jac_solve(p, tr, v_tau, m.F_dot / k_hat)
     jd1, jd2 = man.jac_dot_times(p, tr, m.w1, m.w2, qh1, qh2)
     r1, r2 = man.jac_solve(p, tr, beta_tau - jd1, beta_n - jd2)  # J^-1 (beta - J' q_hat')
+    return ControlTerms(fc, F_et, FC_tau, FC_n, r1, r2, qh1, qh2)
+
+
+def torques(p: Params, tr: man.Trig, m: Measurement, c: ControlTerms) -> Control:
+    """``u = M_hat r + C_hat q_hat' + F_hat + G_hat + J^T F_C`` with the controller's arm."""
+    a = man.controller_arm(p)
+    r1, r2, qh1, qh2, FC_tau, FC_n = c.r1, c.r2, c.qh1, c.qh2, c.FC_tau, c.FC_n
+    j11, j12, j21, j22 = man.jacobian(p, tr)
     m11, m12, m22 = man.mass_matrix(a, tr)
     cq1, cq2 = man.coriolis_times(a, tr, m.w1, m.w2, qh1, qh2)
     fv1, fv2 = man.viscous(a, m.w1, m.w2)
@@ -164,7 +189,7 @@ def control_law(p: Params, t, m: Measurement, tr: man.Trig) -> Control:
     um2 = (-j12 * t1 + j11 * t2) * inv_det
     u1 = t1 + j11 * FC_tau + j21 * FC_n
     u2 = t2 + j12 * FC_tau + j22 * FC_n
-    return Control(u1, u2, fc.U_n, fc.U_v, fc.U_F, um1, um2, F_et)
+    return Control(u1, u2, c.fc.U_n, c.fc.U_v, c.fc.U_F, um1, um2, c.F_et)
 
 
 def arm_acceleration(p: Params, tr: man.Trig, w1, w2, u1, u2, lam_tau, lam_n):
@@ -178,6 +203,23 @@ def arm_acceleration(p: Params, tr: man.Trig, w1, w2, u1, u2, lam_tau, lam_n):
     b1 = u1 - cw1 - fv1 - g1 + j11 * lam_tau + j21 * lam_n
     b2 = u2 - cw2 - fv2 - g2 + j12 * lam_tau + j22 * lam_n
     return man.mass_solve(a, tr, b1, b2)
+
+
+def continuous_acceleration(p: Params, tr: man.Trig, w1, w2, c: ControlTerms, lam_tau, lam_n):
+    r"""``q''`` of eq (1) under ``torques`` evaluated at the same instant, in one expression:
+    ``q'' = r + M^-1 [(M_hat - M) r + C_hat q_hat' - C q' + (F_hat - F) + (G_hat - G) + J^T (F_C + lambda)]``
+    (the same as ``arm_acceleration(torques(...))``; without mismatch the differences vanish and
+    this is eq (31) joint-wise, with fewer operations per step)."""
+    a, ah = man.plant_arm(p), man.controller_arm(p)
+    j11, j12, j21, j22 = man.jacobian(p, tr)
+    d1, d2, d3 = ah.a1 - a.a1, (ah.a2 - a.a2) * tr.c21, ah.a3 - a.a3
+    f_tau, f_n = c.FC_tau + lam_tau, c.FC_n + lam_n
+    b1 = (d1 * c.r1 + d2 * c.r2 - tr.s21 * w2 * (ah.a2 * c.qh2 - a.a2 * w2) + (ah.a4 - a.a4) * w1
+          + (ah.a6 - a.a6) * tr.c1 + j11 * f_tau + j21 * f_n)
+    b2 = (d2 * c.r1 + d3 * c.r2 + tr.s21 * w1 * (ah.a2 * c.qh1 - a.a2 * w1) + (ah.a5 - a.a5) * w2
+          + (ah.a7 - a.a7) * tr.c2 + j12 * f_tau + j22 * f_n)
+    m1, m2 = man.mass_solve(a, tr, b1, b2)
+    return c.r1 + m1, c.r2 + m2
 
 
 def contact_at(p: Params, tr: man.Trig, w1, w2):
@@ -217,7 +259,9 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     estimates ``F_en'`` and ``F_en''`` with the filter states (``F_en' ~ F_f'``,
     ``F_en'' ~ F_f''``). The plant (``arm_acceleration``) is eq (1) with
     ``lambda = [-mu |F_en| sign(c_tau'), -F_en]`` (eq 74, friction opposing motion).
-    Without mismatch the model-based terms cancel and this is eq (31).
+    Without mismatch the model-based terms cancel and this is eq (31). The acceleration is
+    written as one expression (``continuous_acceleration``), equal to the plant under the
+    torques; the sampled controller (``cfc_jax._sampled``) applies the torques themselves.
 
     ``trig(q1, q2, t) -> Trig`` evaluates the trigonometry (default: ``cfc_jax.sincos``
     behind conditionals, ``cfc_jax._manipulator.trig_isolated``); the tests pass one built on
@@ -227,10 +271,11 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     phys = contact_at(p, tr, x.w1, x.w2)
     F_en, lam_tau, lam_n = phys[5], phys[6], phys[7]
     F_ddot = force_filter_ddot(p, F_en, x.F_f, x.F_f_dot)
-    ctl = control_law(p, t, Measurement(x.q1, x.q2, x.w1, x.w2, F_en, x.F_f_dot, F_ddot), tr)
-    dw1, dw2 = arm_acceleration(p, tr, x.w1, x.w2, ctl.u1, ctl.u2, lam_tau, lam_n)
+    m = Measurement(x.q1, x.q2, x.w1, x.w2, F_en, x.F_f_dot, F_ddot)
+    terms = control_terms(p, t, m, tr)
+    dw1, dw2 = continuous_acceleration(p, tr, x.w1, x.w2, terms, lam_tau, lam_n)
     dx = FullState(x.w1, x.w2, dw1, dw2, x.F_f_dot, F_ddot)
-    return dx, plant_signals(p, t, tr, x, ctl, phys)
+    return dx, plant_signals(p, t, tr, x, torques(p, tr, m, terms), phys)
 
 
 MODELS = {"reduced": reduced, "full": full}

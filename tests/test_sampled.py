@@ -259,3 +259,20 @@ def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys()
         return float(np.mean(np.asarray(c)))
 
     assert expected(res.params) < expected(p)
+
+
+@pytest.mark.parametrize("mismatch", [{}, dict(arm_error=0.2, payload=0.3, k_e_error=-0.1)])
+def test_continuous_acceleration_is_the_plant_under_the_torques(mismatch):
+    # the continuous model's one-expression acceleration against eq (1) driven by control_law
+    from cfc_jax import _closed_loop as cl
+    from cfc_jax import _manipulator as man
+
+    p = cfc_jax.paper_params(eps_friction=1e-3, **mismatch)
+    x = cl.FullState(*(jnp.array(v) for v in (1.0, -1.1, 0.05, -0.03, -9.0, 3.0)))
+    dx, _ = cl.full(p, jnp.array(3.0), x)
+    tr = man.trig(x.q1, x.q2)
+    phys = cl.contact_at(p, tr, x.w1, x.w2)
+    m = cl.Measurement(x.q1, x.q2, x.w1, x.w2, phys[5], x.F_f_dot, cl.force_filter_ddot(p, phys[5], x.F_f, x.F_f_dot))
+    u = cl.control_law(p, jnp.array(3.0), m, tr)
+    acc = cl.arm_acceleration(p, tr, x.w1, x.w2, u.u1, u.u2, phys[6], phys[7])
+    np.testing.assert_allclose([float(dx.w1), float(dx.w2)], [float(a) for a in acc], rtol=1e-12)

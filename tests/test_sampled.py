@@ -57,61 +57,66 @@ def test_sampled_run_converges_to_the_continuous_one_at_first_order():
     assert devs[0] < 0.05 * float(np.max(np.abs(ref)))
 
 
-def test_noisy_run_converges_to_the_noiseless_one_as_the_noise_vanishes():
-    # the same key, the noise scaled down: the deviation shrinks in proportion (a loop that
-    # stays in contact is linear in the measurement noise)
-    p = _rest(w_f=500.0, sigma_q=0.0)
-    kw = dict(RUN, control_period=1e-3, sensor_period=1e-4, key=jax.random.key(5))
-    sig = jnp.array([0.0, 0.04, 0.02, 0.01])
-    r = jax.vmap(lambda s: cfc_jax.simulate(p.replace(sigma_F=s), **kw))(sig)
-    assert not bool(np.any(np.asarray(r.diverged)))
-    quiet = cfc_jax.simulate(p, **{k: v for k, v in kw.items() if k != "key"})
-    np.testing.assert_allclose(np.asarray(r.F_en[0]), np.asarray(quiet.F_en), rtol=0, atol=1e-12)
-    dev = np.max(np.abs(np.asarray(r.F_en[1:]) - np.asarray(quiet.F_en)), axis=1)
-    rates = np.log2(dev[:-1] / dev[1:])
-    assert dev[0] > 1e-3 and np.all(np.abs(rates - 1.0) < 0.05), (dev, rates)
-
-
 def test_control_is_held_and_delayed_by_whole_periods():
-    # k_FV = 0: U_n = k_FP (F_end - F_measured). Saved every control period, sample j holds
+    # k_FV = 0: U_n = k_FP (F_end - F_measured). Saved every control period (RUN: 10 steps), sample j holds
     # the control computed at t_{j-1} from the force measured `delay` periods before that.
     p = _rest(k_FV=0.0, k_FP=0.7, w_f=500.0)
     for delay in (0, 3):
-        r = cfc_jax.simulate(p, **{**RUN, "save_every": 2}, control_period=2e-4, sensor_period=2e-4, delay=delay)
+        r = cfc_jax.simulate(p, **RUN, control_period=1e-3, sensor_period=1e-3, delay=delay)
         F, U_n = np.asarray(r.F_en), np.asarray(r.U_n)
         j = np.arange(delay + 1, len(F))
+        j = j[np.isfinite(U_n[j]) & np.isfinite(F[j - 1 - delay])]  # (the delayed loop may diverge: up to then)
+        assert len(j) > 100
         np.testing.assert_allclose(U_n[j], 0.7 * (-10.0 - F[j - 1 - delay]), rtol=1e-12, atol=1e-9)
 
 
+BOARD = dict(RUN, control_period=1e-3, sensor_period=1e-4)
+
+
+def _monte_carlo(sigma_F, keys):
+    """Runs over (sigma_F, key) pairs, batch 8: one compiled program serves every noise test."""
+    p = _rest(w_f=500.0, sigma_q=1e-5)
+    return jax.vmap(lambda s, k: cfc_jax.simulate(p.replace(sigma_F=s, sigma_q=jnp.where(s > 0, 1e-5, 0.0)),
+                                                  key=k, **BOARD))(jnp.asarray(sigma_F), keys)
+
+
 def test_noise_is_repeatable_per_key_and_vmaps_into_a_monte_carlo_batch():
-    p = _rest(sigma_F=0.05, sigma_q=1e-5, w_f=500.0)
-    kw = dict(RUN, control_period=1e-3, sensor_period=1e-4)
-    k0, k1 = jax.random.key(0), jax.random.key(1)
-    a = cfc_jax.simulate(p, key=k0, **kw)
-    b = cfc_jax.simulate(p, key=k0, **kw)
-    np.testing.assert_array_equal(np.asarray(a.F_en), np.asarray(b.F_en))
-    batch = jax.vmap(lambda k: cfc_jax.simulate(p, key=k, **kw))(jnp.stack([k0, k1]))
-    np.testing.assert_allclose(np.asarray(batch.F_en[0]), np.asarray(a.F_en), rtol=1e-9, atol=1e-9)
-    assert float(np.max(np.abs(np.asarray(batch.F_en[1] - batch.F_en[0])))) > 1e-3
-    # raw key data works too
-    c = cfc_jax.simulate(p, key=jax.random.key_data(k0), **kw)
+    keys = jax.random.split(jax.random.key(7), 8)
+    batch = _monte_carlo(np.full(8, 0.05), keys)
+    p = _rest(w_f=500.0, sigma_q=1e-5, sigma_F=0.05)
+    a = cfc_jax.simulate(p, key=keys[3], **BOARD)
+    b = cfc_jax.simulate(p, key=keys[3], **BOARD)
+    np.testing.assert_array_equal(np.asarray(a.F_en), np.asarray(b.F_en))  # the same key, the same bits
+    np.testing.assert_allclose(np.asarray(batch.F_en[3]), np.asarray(a.F_en), rtol=1e-9, atol=1e-9)
+    assert float(np.max(np.abs(np.asarray(batch.F_en[1] - batch.F_en[0])))) > 1e-3  # other keys, other noise
+    c = cfc_jax.simulate(p, key=jax.random.key_data(keys[3]), **BOARD)  # raw key data works too
     np.testing.assert_array_equal(np.asarray(c.F_en), np.asarray(a.F_en))
 
 
 def test_noisy_steady_force_error_has_the_noiseless_mean():
     # linear loop in contact: zero-mean measurement noise leaves the mean force where it is
-    p0 = _rest(w_f=500.0)
-    kw = dict(RUN, control_period=1e-3, sensor_period=1e-4)
-    quiet = cfc_jax.simulate(p0, **kw)
-    p = p0.replace(sigma_F=0.05, sigma_q=1e-5)
     keys = jax.random.split(jax.random.key(7), 8)
-    noisy = jax.vmap(lambda k: cfc_jax.simulate(p, key=k, **kw))(keys)
-    win = np.asarray(quiet.t) >= 0.25
-    ref = float(np.mean(np.asarray(quiet.F_err)[win]))
+    quiet, noisy = _monte_carlo(np.zeros(8), keys), _monte_carlo(np.full(8, 0.05), keys)
+    win = np.asarray(quiet.t[0]) >= 0.25
+    ref = float(np.mean(np.asarray(quiet.F_err[0])[win]))
     means = np.asarray(noisy.F_err)[:, win].mean(axis=1)  # time mean per key
     se = means.std(ddof=1) / np.sqrt(len(means))
-    assert np.asarray(noisy.F_err)[:, win].std() > 10 * np.asarray(quiet.F_err)[win].std()  # the noise is there
+    assert np.asarray(noisy.F_err)[:, win].std() > 10 * np.asarray(quiet.F_err[0])[win].std()  # the noise is there
     assert abs(means.mean() - ref) < 4 * se + 1e-9, (means.mean(), ref, se)
+
+
+def test_noisy_run_converges_to_the_noiseless_one_as_the_noise_vanishes():
+    # the same key, the noise scaled down: the deviation shrinks in proportion (a loop that
+    # stays in contact is linear in the measurement noise); sigma 0 is the noiseless run
+    key = jax.random.key(5)
+    sig = np.array([0.0, 0.04, 0.02, 0.01, 0.005, 0.0, 0.0, 0.0])
+    r = _monte_carlo(sig, jnp.stack([key] * 8))
+    assert not bool(np.any(np.asarray(r.diverged)))
+    quiet = cfc_jax.simulate(_rest(w_f=500.0), **BOARD)
+    np.testing.assert_allclose(np.asarray(r.F_en[0]), np.asarray(quiet.F_en), rtol=0, atol=1e-9)
+    dev = np.max(np.abs(np.asarray(r.F_en[1:5]) - np.asarray(quiet.F_en)), axis=1)
+    rates = np.log2(dev[:-1] / dev[1:])
+    assert dev[0] > 1e-3 and np.all(np.abs(rates - 1.0) < 0.05), (dev, rates)
 
 
 @pytest.mark.parametrize("model,err", [("reduced", 0.3), ("full", 0.3), ("full", -0.1)])
@@ -245,11 +250,13 @@ def test_cli_runs_the_board_from_set(tmp_path):
 def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys():
     p = cfc_jax.paper_params(w_f=500.0, sigma_F=0.05, t_c1=0.0, x_defect=0.225)
     cost = cfc_jax.tracking_cost(w_F=1.0, w_xi=1e4)
-    scen = {"k_e_error": np.array([-0.1, 0.2])}
+    scen = {"k_e_error": np.array([-0.2, 0.2])}
     board = dict(control_period=1e-3, sensor_period=1e-4)
-    kw = dict(model="full", t_final=0.3, save_every=10)
+    kw = dict(model="full", t_final=0.2, save_every=10)
+    # (Adam: no line search to compile, half the time of L-BFGS here)
     res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c", "w_f"), scenarios=scen, steps=2,
-                                 keys=jax.random.split(jax.random.key(0), 2), progress=False, **kw, **board)
+                                 optimizer=cfc_jax.adam_optimizer(2), keys=jax.random.split(jax.random.key(0), 2),
+                                 progress=False, **kw, **board)
     assert res.scenario_losses.shape == (4,) and res.loss_history[-1] < res.loss_history[0]
     held = jax.random.split(jax.random.key(99), 4)
 

@@ -77,7 +77,8 @@ def _parser() -> argparse.ArgumentParser:
             continue
         s.add_argument("--config", help="scenario file (TOML)")
         s.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                       help="override a scenario entry: a Params field, dt, t_final, model, base, optimize.KEY")
+                       help="override a scenario entry: a Params field, dt, t_final, model, base, "
+                       "control_period, sensor_period, delay, seed (the board, full model), optimize.KEY")
         s.add_argument("--print-config", action="store_true", help="print the resolved scenario and exit")
         if name == "simulate":
             from ._scenario import MODEL_CHOICES

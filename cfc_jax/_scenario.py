@@ -6,6 +6,10 @@ A scenario holds everything a run needs::
     t_final = 10.0             # [s]
     dt = 0.001                 # [s], optional
     base = "paper"             # "paper" (section 5.2) or "case_study" (section 5.1)
+    control_period = 1e-3      # [s], optional: the controller on a board (full model)
+    sensor_period = 1e-4       # [s], optional
+    delay = 0                  # sensor periods, optional
+    seed = 0                   # noise key (with sigma_F or sigma_q > 0)
 
     [params]                   # any cfc_jax.Params field; see cfc_jax.UNITS
     k_k = 24000.0
@@ -20,6 +24,7 @@ A scenario holds everything a run needs::
     w_F = 1.0
     w_xi = 2.4e7
     steps = 15
+    n_keys = 4                 # noise keys the expected cost averages over (noisy runs)
 
 Every problem is a ``ScenarioError`` with one readable message (the CLI exits 2).
 """

@@ -42,13 +42,17 @@ def fig14_board(cfc_jax, jax, jnp, args, out):
 
     rows = []
     fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+    p = cfc_jax.paper_params()
+    kw = dict(model="full", t_final=args.t_final, dt=1e-4, save_every=10)
+    w_fs = jnp.array([2000.0, args.w_f_narrow])
+
+    def batch(q, **board):  # both filters at once (the programs of the rate map's batches)
+        return jax.vmap(lambda w: cfc_jax.simulate(q.replace(w_f=w), **kw, **board))(w_fs)
+
+    runs = (batch(p), batch(p, control_period=1e-3, sensor_period=1e-4),
+            batch(p.replace(sigma_F=0.05), control_period=1e-3, sensor_period=1e-4, key=jax.random.key(0)))
     for col, w_f in enumerate((2000.0, args.w_f_narrow)):
-        p = cfc_jax.paper_params(w_f=w_f)
-        kw = dict(model="full", t_final=args.t_final, dt=1e-4, save_every=10)
-        cont = cfc_jax.simulate(p, **kw)
-        board = cfc_jax.simulate(p, control_period=1e-3, sensor_period=1e-4, **kw)
-        noisy = cfc_jax.simulate(p.replace(sigma_F=0.05), control_period=1e-3, sensor_period=1e-4,
-                                 key=jax.random.key(0), **kw)
+        cont, board, noisy = (jax.tree_util.tree_map(lambda v: v[col], r) for r in runs)
         t = np.asarray(cont.t)
         for r, label, style in ((cont, "continuous", "-"), (board, "1 kHz / 10 kHz", "--"),
                                 (noisy, "1 kHz / 10 kHz, sigma_F = 0.05 N", ":")):

@@ -151,6 +151,17 @@ def _simulate_models(args, raw, scn) -> tuple:
     return tuple(MODELS) if name == "both" else (name,)
 
 
+def _board_for(p, scn, model):
+    """``(params, board settings)`` of one model's run. With ``model = "both"`` the board and
+    the noise go to the full model; the reduced one, the continuous exact-cancellation limit,
+    runs without them as the reference."""
+    from ._scenario import board_kwargs
+
+    if scn["model"] == "both" and model != "full":
+        return p.replace(sigma_F=0.0, sigma_q=0.0), {}
+    return p, board_kwargs(scn)
+
+
 def _precheck(args, raw, scn) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
     from ._rollout import check_workspace, plan_steps, resolve_dt
@@ -164,13 +175,13 @@ def _precheck(args, raw, scn) -> None:
     models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
     if args.command == "simulate":
         for m in models:  # raises ValueError naming the stability bound
-            board = board_kwargs(scn) if m == "full" or scn["model"] != "both" else {}
+            q, board = _board_for(p, scn, m)
             sampled = m == "full" and ("control_period" in board or "sensor_period" in board)
-            dt = resolve_dt(p, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True, sampled)
+            dt = resolve_dt(q, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True, sampled)
             t_final, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
             from ._sampled import plan
 
-            plan(p, m, dt, t_final, board.get("control_period"), board.get("sensor_period"), board.get("delay", 0),
+            plan(q, m, dt, t_final, board.get("control_period"), board.get("sensor_period"), board.get("delay", 0),
                  board.get("key"))
             from ._rollout import check_memory
 
@@ -217,7 +228,7 @@ def simulate_cmd(args, raw, scn) -> dict:
     import cfc_jax
 
     from ._plots import fig14
-    from ._scenario import board_kwargs, build_params
+    from ._scenario import build_params
 
     p = build_params(scn)
     models = _simulate_models(args, raw, scn)
@@ -226,10 +237,8 @@ def simulate_cmd(args, raw, scn) -> dict:
     t_end = scn["t_final"]
     for m in models:
         t0 = time.perf_counter()
-        # with model = "both" the board settings go to the full model (the reduced one is
-        # the continuous limit)
-        board = board_kwargs(scn) if m == "full" or scn["model"] != "both" else {}
-        r = cfc_jax.simulate(p, model=m, t_final=t_end, dt=scn.get("dt", "auto"), integrator=scn["integrator"],
+        q, board = _board_for(p, scn, m)
+        r = cfc_jax.simulate(q, model=m, t_final=t_end, dt=scn.get("dt", "auto"), integrator=scn["integrator"],
                              save_every=None, **board)
         jax.block_until_ready(r)
         runs[m] = r

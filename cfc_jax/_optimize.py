@@ -185,6 +185,7 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
     ``"_key"`` (raw key data) is the noise key of each scenario."""
     fixed_cost = cost
     board = dict(board)
+    key_impl = board.pop("key_impl", "threefry2x32")
 
     def loss(log_g, exclude, params, scen, cost):
         cost = fixed_cost if fixed_cost is not None else cost
@@ -192,6 +193,8 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
         def one(sc):
             sc = dict(sc)
             key = sc.pop("_key", None)
+            if key is not None:
+                key = jax.random.wrap_key_data(key, impl=key_impl)
             q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
             r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
                          key=key, **board)
@@ -292,16 +295,18 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
 
 
 def _check_keys(keys):
-    """``(K, 2)`` uint32 key data, or ``None``."""
+    """``((K, n) uint32 key data, the key implementation's name)``, or ``(None, None)``."""
     if keys is None:
-        return None
+        return None, None
+    impl = "threefry2x32"
     if hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        impl = str(jax.random.key_impl(keys))
         keys = jax.random.key_data(keys)
     a = np.asarray(keys)
-    if a.dtype != np.uint32 or a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1:
+    if a.dtype != np.uint32 or a.ndim != 2 or a.shape[0] < 1 or (impl == "threefry2x32" and a.shape[1] != 2):
         raise ValueError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
                          f"got an array of {a.dtype} {a.shape}.")
-    return a
+    return a, impl
 
 
 def _n_scenarios(scenarios) -> int:
@@ -492,7 +497,8 @@ def optimize_gains(
         raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
     bounds = _check_bounds(bounds, gains)
     t_final = seconds("t_final", t_final)
-    dt = resolve_dt(params, model, "rk4", t_final, dt, False)
+    sampled = model == "full" and (control_period is not None or sensor_period is not None)
+    dt = resolve_dt(params, model, "rk4", t_final, dt, False, sampled)
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
     if isinstance(cost, TrackingCost):
         ts = np.arange(n_seg + 1) * save_every * dt
@@ -501,11 +507,14 @@ def optimize_gains(
                              f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
     board = tuple((k, v) for k, v in (("control_period", control_period), ("sensor_period", sensor_period),
                                       ("delay", delay)) if v is not None and (k != "delay" or v != 0))
-    key_data = _check_keys(keys)
-    _sampled.plan(params, model, dt, t_final, control_period, sensor_period, delay,
-                  None if key_data is None else key_data[0])
+    if keys is not None:
+        board = board + (("key_impl", _check_keys(keys)[1]),)
+    key_data, key_impl = _check_keys(keys)
     n_scen = _n_scenarios(scenarios)
     scen_params = [params.replace(**{k: float(v[i]) for k, v in scenarios.items()}) for i in range(n_scen)]
+    one_key = None if key_data is None else jax.random.wrap_key_data(jnp.asarray(key_data[0]), impl=key_impl)
+    for q in scen_params:  # each scenario's noise too (a sigma may vary by scenario)
+        _sampled.plan(q, model, dt, t_final, control_period, sensor_period, delay, one_key)
     if key_data is not None:
         # every scenario with every key, scenario-major
         n_k = len(key_data)
@@ -519,7 +528,7 @@ def optimize_gains(
             if i in skip:
                 continue
             q = q.replace(**dict(zip(gains, (float(v) for v in gvals))))
-            bound = max_stable_dt(q, model, "rk4", t_final, bool(board) and model == "full")[0]
+            bound = max_stable_dt(q, model, "rk4", t_final, sampled)[0]
             if dt > bound:
                 where = f" in scenario {i}" if scenarios else ""
                 gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))

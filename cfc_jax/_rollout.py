@@ -52,7 +52,9 @@ class Rollout(NamedTuple):
     A bounded run need not be at rest: ``cfc_jax.settled`` says whether it is.
     ``xi`` is the controller's variable, ``c_n - F_end / k_e_hat``. With sampled control the
     plant's signals are the true ones (``F_en`` is the force on the tool, not its noisy
-    sample) and ``U_n, U_v, U_F, u_m, F_et, u`` are the values held at that time.
+    sample) and ``U_n, U_v, U_F, u_m, F_et, u`` are the values held during the step that
+    ends at that time (computed at the last control instant before it; at ``t = 0``, the
+    control of the noise-free initial sample).
     """
 
     t: jax.Array
@@ -450,6 +452,9 @@ def simulate(
 def warn_unstable_reduced(p: Params, model: str) -> None:
     """Warn when the reduced model is asked for an underestimated stiffness: it shows the slow
     manifold only, while the fast mode it leaves out is unstable (``cfc_jax.modes``)."""
+    if model == "reduced" and any(_is_concrete(v) and np.any(np.asarray(v) != 0) for v in (p.arm_error, p.payload)):
+        warnings.warn("the reduced model has no arm: arm_error and payload are ignored (model='full' uses them).",
+                      CfcWarning, stacklevel=3)
     if model == "reduced" and _is_concrete(p.k_e_error) and np.any(np.asarray(p.k_e_error) < 0):
         warnings.warn(
             f"k_e_error={float(np.min(np.asarray(p.k_e_error))):+.3g} < 0: with an underestimated stiffness the "

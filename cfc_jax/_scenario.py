@@ -233,18 +233,19 @@ def resolve(raw: dict) -> dict:
     return scn
 
 
-def board_kwargs(scn: dict, model: str | None = None) -> dict:
-    """``simulate``'s board settings from a scenario (empty for the continuous controller or a
-    model other than ``"full"`` when ``model`` is given): ``control_period``, ``sensor_period``,
-    ``delay`` and, for a noisy run, ``key = jax.random.key(seed)`` (seed 0 by default)."""
+def board_kwargs(scn: dict) -> dict:
+    """``simulate``'s board settings from a scenario: ``control_period``, ``sensor_period``,
+    ``delay`` and, when any noise is asked for (``sigma_F`` or ``sigma_q`` > 0 in ``[params]``,
+    the grid or the optimization's scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
     kw = {k: scn[k] for k in ("control_period", "sensor_period", "delay") if k in scn}
     p = build_params(scn)
-    if float(p.sigma_F) > 0 or float(p.sigma_q) > 0:
+    tables = [scn.get("grid", {}), scn.get("optimize", {}).get("scenarios", {})]
+    noisy = float(p.sigma_F) > 0 or float(p.sigma_q) > 0 or any(
+        np.any(np.asarray(t.get(k, 0.0)) > 0) for t in tables for k in ("sigma_F", "sigma_q"))
+    if noisy:
         import jax
 
         kw["key"] = jax.random.key(int(scn.get("seed", 0)))
-    if model is not None and model != "full" and not kw:
-        return {}
     return kw
 
 

@@ -20,10 +20,11 @@ The modes of the closed loop, for a given set of gains:
   ``m w^2 e / (1 + e) < -(K + 2 zeta w k_c)``, negative: unstable, the sooner the wider
   the filter. The reduced model is the limit ``w -> inf`` (exact ``F_en''``): there the
   fast mode ``m (1 - r) s + (k_FV k_e + k_c) = 0`` is unstable for any underestimate,
-  and it is reported with the reduced model's modes.
+  and it is reported with the reduced model's modes (an overestimate's is stable and not
+  part of the reduced model's equations: it does not bound the step).
 - sampled control (``sampled=True``): the integration step sees only the plant between
-  control instants (torques held): in contact the arm on the surface,
-  ``m s^2 + k_e = 0``; the stability of the sampled loop itself is the control
+  control instants (torques held): in contact the arm on the surface with its joints'
+  viscous friction, ``m s^2 + b s + k_e = 0``; the stability of the sampled loop itself is the control
   period's, judged by running it (``diverged``).
 
 A step ``dt`` is stable when ``|R(lambda dt)| <= 1`` for every mode, ``R`` being the
@@ -51,8 +52,12 @@ def _path_mass(p: Params, ts):
     y = jnp.full_like(x_path, p.F_end / p.k_e)
     q1, q2 = man.inverse_kinematics(p, x_path, y)
     tr = man.trig(q1, q2)
-    # the plant's (payload included) and the controller's normal inertia
-    return man.normal_effective_mass(man.plant_arm(p), tr), man.normal_effective_mass(man.controller_arm(p), tr)
+    # the plant's (payload included) and the controller's normal inertia, and the normal
+    # component of the joints' viscous friction, (J^-T diag(a4, a5) J^-1)_22 [kg/s]
+    j11, j12, _, _ = man.jacobian(p, tr)
+    damping = (p.a4 * j12 * j12 + p.a5 * j11 * j11) / man.jac_det(p, tr) ** 2
+    return (man.normal_effective_mass(man.plant_arm(p), tr), man.normal_effective_mass(man.controller_arm(p), tr),
+            damping)
 
 
 def _np(x):
@@ -67,15 +72,18 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     one_minus_r = _np(p.k_e_error) / (1.0 + _np(p.k_e_error))  # 1 - k_e / k_e_hat
     out: list[tuple[complex, str]] = []
 
-    def ends():
+    def ends(with_damping=False):
         # (plant, controller) normal inertia [kg] where the plant's is least and most
-        m_n, m_hat = (np.asarray(v) for v in _path_mass(p, jnp.linspace(0.0, t_final, 33)))
-        return [(float(m_n[i]), float(m_hat[i])) for i in (int(np.argmin(m_n)), int(np.argmax(m_n)))]
+        m_n, m_hat, b = (np.asarray(v) for v in _path_mass(p, jnp.linspace(0.0, t_final, 33)))
+        idx = (int(np.argmin(m_n)), int(np.argmax(m_n)))
+        if with_damping:
+            return [(float(m_n[i]), float(b[i])) for i in idx]
+        return [(float(m_n[i]), float(m_hat[i])) for i in idx]
 
     if sampled:
-        for m, _ in ends():
-            for r in np.roots([m, 0.0, k_e]):
-                out.append((complex(r), f"arm on the surface, torques held, m = {m:.3g} kg"))
+        for m, b in ends(with_damping=True):
+            for r in np.roots([m, b, k_e]):
+                out.append((complex(r), f"arm on the surface, torques held, m = {m:.3g} kg, joint friction {b:.3g} kg/s"))
         return out
     for r in np.roots([1.0, k_V, k_P]):
         out.append((complex(r), "tangential error (eq 39)"))
@@ -83,7 +91,7 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     if model == "reduced":
         out.append((complex(-K / (k_FV * k_e + k_c)), "normal, in contact (eq 59)"))
         out.append((complex(-k_k / k_c), "normal, off contact (eq 53)"))
-        if one_minus_r != 0:
+        if one_minus_r < 0:  # (an overestimate's fast mode is stable, and the reduced model has none)
             for m, _ in ends():
                 out.append((complex(-(k_FV * k_e + k_c) / (m * one_minus_r)),
                             f"normal, in contact, fast: stiffness estimate k_e_error = {float(p.k_e_error):+.3g} "

@@ -439,8 +439,7 @@ def sweep(
                              control_period, sensor_period, delay, key)
     board = {} if sampling is None else dict(
         sampling=sampling.static(), counts=(sampling.n_control, sampling.n_sensor),
-        key=None if not sampling.noisy else tuple(int(v) for v in np.asarray(
-            jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key)))
+        key=None if not sampling.noisy else _key_spec(key))
     devices = list(jax.local_devices()) if devices is None else list(devices)
     n_dev = len(devices)
     if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) < 1):
@@ -555,6 +554,14 @@ def _read_chunk(path: str, ident_sha: str, n: int, index: int) -> dict:
 _COMPILED: dict = {}
 
 
+def _key_spec(key) -> tuple:
+    """A key as ``(implementation, data)`` of plain values: hashable (the compiled program's
+    cache key) and stored in the sweep's manifest."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return str(jax.random.key_impl(key)), tuple(int(v) for v in np.asarray(jax.random.key_data(key)))
+    return "threefry2x32", tuple(int(v) for v in np.asarray(key))
+
+
 def _tiling(chunk: int, n_dev: int, tile: int = TILE) -> tuple[int, int]:
     """``(batch, tile)``: a compiled batch of ``n_dev`` equal shares, each a whole number of
     tiles of a multiple of ``LANES`` combinations."""
@@ -582,7 +589,8 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
         if kw.get("counts") is not None:
             kw["counts"] = jnp.array(kw["counts"], jnp.int32)
         if kw.get("key") is not None:
-            kw["key"] = jnp.array(kw["key"], jnp.uint32)
+            impl, data = kw["key"]
+            kw["key"] = jax.random.wrap_key_data(jnp.array(data, jnp.uint32), impl=impl)
 
         def one(cols):
             p = _unflatten(params.profile, [cols[k] if k in cols else consts[k] for k in ARRAY_FIELDS])

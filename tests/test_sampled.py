@@ -283,3 +283,27 @@ def test_continuous_acceleration_is_the_plant_under_the_torques(mismatch):
     u = cl.control_law(p, jnp.array(3.0), m, tr)
     acc = cl.arm_acceleration(p, tr, x.w1, x.w2, u.u1, u.u2, phys[6], phys[7])
     np.testing.assert_allclose([float(dx.w1), float(dx.w2)], [float(a) for a in acc], rtol=1e-12)
+
+
+def test_settings_a_review_found_refused_or_ignored_are_taken():
+    # an overestimated stiffness adds no step limit to the reduced model (its fast mode is
+    # stable and not in the reduced equations), and explicit Euler runs the board
+    p = _rest(k_e_error=0.05)
+    assert cfc_jax.max_stable_dt(p, "reduced", t_final=0.5)[0] > 1e-3
+    assert cfc_jax.max_stable_dt(_rest(w_f=500.0), "full", "euler", t_final=0.5, sampled=True)[0] > 1e-3
+    # noise that varies by scenario needs keys, as noise in the base parameters does
+    with pytest.raises(ValueError, match="needs a key"):
+        cfc_jax.optimize_gains(_rest(), cfc_jax.tracking_cost(1.0, 1e4), scenarios={"sigma_F": np.array([0.0, 0.05])},
+                               model="full", t_final=0.5, control_period=1e-3, sensor_period=1e-4, _plan_only=True)
+    # the reduced model says that it ignores the arm
+    with pytest.warns(cfc_jax._io.CfcWarning, match="no arm"):
+        cfc_jax.simulate(_rest(payload=0.2), t_final=0.1)
+
+
+def test_cli_both_models_with_noise_runs_the_reduced_one_noise_free(tmp_path):
+    from cfc_jax._cli import main
+
+    rc = main(["simulate", "--out", str(tmp_path / "both"), "--quiet", "--set", "model=both", "--set", "t_final=0.5",
+               "--set", "sensor_period=1e-4", "--set", "control_period=1e-3", "--set", "sigma_F=0.05",
+               "--set", "w_f=500", "--set", "profile=uniform"])
+    assert rc == 0

@@ -89,6 +89,8 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--grid", action="append", default=[], metavar="NAME=AXIS",
                            help="grid axis as start:stop:count or a,b,c (repeatable)")
             s.add_argument("--chunk-size", type=int, default=None)
+            s.add_argument("--format", choices=("npz", "netcdf"), default="npz",
+                           help="netcdf: also write sweep/result.nc (CF units; needs the xarray extra)")
     return ap
 
 
@@ -170,6 +172,14 @@ def _precheck(args, raw, scn) -> None:
     p = build_params(scn)
     if args.command == "sweep" and not scn["grid"]:
         raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
+    if args.command == "sweep" and getattr(args, "format", "npz") == "netcdf":
+        try:
+            import scipy  # noqa: F401
+            import xarray  # noqa: F401
+        except ImportError:
+            from ._xarray import INSTALL
+
+            raise UsageError(f"--format netcdf needs xarray and scipy: {INSTALL}.") from None
     if args.command != "simulate" and scn["model"] == "both":
         raise UsageError(f"model = 'both' is for simulate; {args.command} runs one model ('reduced' or 'full').")
     models = _simulate_models(args, raw, scn) if args.command == "simulate" else (scn["model"],)
@@ -346,6 +356,12 @@ def sweep_cmd(args, raw, scn) -> dict:
         "largest_xi_deviation_settled": largest,
         "result": os.path.join(args.out, "sweep", "result.npz"), "plot": plot, "code": cfc_jax.code_version(),
     }
+    if args.format == "netcdf":
+        nc = os.path.join(args.out, "sweep", "result.nc")
+        tmp = nc + ".tmp"
+        res.to_xarray().to_netcdf(tmp, engine="scipy")
+        os.replace(tmp, nc)  # atomically, as every other file
+        summary["netcdf"] = nc
     if largest is None:
         dev_line = "  largest |xi_ss - closed form|: none to report (no combination settled without diverging)"
     else:
@@ -358,7 +374,8 @@ def sweep_cmd(args, raw, scn) -> dict:
              f"  diverged: {summary['n_diverged']}" + (" (first: " + ", ".join(
                  f"{k}={v:.4g}" for k, v in summary["diverged"][0].items()) + ")" if summary["diverged"] else ""),
              f"  bounded but not settled by t_final: {summary['n_not_settled']}",
-             f"wrote {summary['result']}, {plot} and summary.json to {args.out}"]
+             f"wrote {summary['result']}" + (f", {summary['netcdf']}" if "netcdf" in summary else "")
+             + f", {plot} and summary.json to {args.out}"]
     summary["text"] = lines
     return summary
 

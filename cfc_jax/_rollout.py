@@ -77,6 +77,13 @@ class Rollout(NamedTuple):
     F_et: jax.Array | None = None
     u: jax.Array | None = None
 
+    def to_xarray(self, batch_dims=None, coords=None):
+        """The run (or a batch of runs) as an ``xarray.Dataset`` with dimension ``t``; batch
+        axes named ``batch_dims`` (optional extra ``cfc_jax[xarray]``; see ``cfc_jax._xarray``)."""
+        from ._xarray import rollout_to_xarray
+
+        return rollout_to_xarray(self, batch_dims, coords)
+
 
 def _healthy(x) -> jax.Array:
     ok = [jnp.all(jnp.isfinite(v) & (jnp.abs(v) < DIVERGENCE_LIMIT)) for v in jax.tree_util.tree_leaves(x)]

@@ -266,6 +266,13 @@ class SweepResult:
             return metrics[name]
         raise AttributeError(name)
 
+    def to_xarray(self):
+        """The result as an ``xarray.Dataset`` (optional extra ``cfc_jax[xarray]``): one
+        dimension per grid axis, units in ``attrs["units"]``; see ``cfc_jax._xarray``."""
+        from ._xarray import sweep_to_xarray
+
+        return sweep_to_xarray(self)
+
     def save(self, path: str) -> None:
         """One self-describing ``.npz``: coordinates, metrics, closed forms, units, info."""
         arrays = {f"coord:{k}": v for k, v in self.coords.items()}

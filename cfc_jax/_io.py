@@ -169,10 +169,14 @@ def version_text() -> str:
 
 
 class Progress:
-    """``label done/total (pct)  rate  ETA  extra`` on one line of stderr.
+    """``label done/total (pct)  rate  ETA  extra`` on one line of stderr, for sweeps and
+    optimizations alike.
 
     ``enabled=None`` shows it only when stderr is a terminal. ``update(done, skipped=True)``
-    restarts the rate clock (work that was loaded, not computed).
+    restarts the rate clock (work that was loaded, not computed). With the optional ``tqdm``
+    installed (``pip install 'cfc_jax[progress]'``) the line is a ``tqdm.auto`` bar, so a
+    notebook shows a proper widget (``enabled=None`` is tqdm's ``disable=None``: the same
+    terminal-only rule); without it, the plain line below.
     """
 
     def __init__(self, total: int, enabled: bool | None, label: str, unit: str):
@@ -181,8 +185,24 @@ class Progress:
         self.t0 = time.perf_counter()
         self.done0: int | None = None
         self._open = False
+        self._bar = None
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:
+            return
+        self._bar = tqdm(total=self.total, desc=label, unit=unit, file=sys.stderr, dynamic_ncols=True,
+                         disable=None if enabled is None else not enabled)
 
     def update(self, done: int, skipped: bool = False, extra: str = "") -> None:
+        if self._bar is not None:
+            if skipped:  # loaded work: moves the bar, not the rate (tqdm's rate follows update())
+                self._bar.n = done
+            else:
+                self._bar.update(done - self._bar.n)
+            if extra:
+                self._bar.set_postfix_str(extra, refresh=False)
+            self._bar.refresh()
+            return
         if self.done0 is None or skipped:
             self.done0, self.t0 = done, time.perf_counter()
         if not self.enabled:
@@ -200,6 +220,9 @@ class Progress:
             self.close()
 
     def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            return
         if self.enabled and self._open:
             sys.stderr.write("\n")
             sys.stderr.flush()

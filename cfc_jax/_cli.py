@@ -167,6 +167,7 @@ def _board_for(p, scn, model):
 def _precheck(args, raw, scn) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
     from ._rollout import check_workspace, plan_steps, resolve_dt
+    from ._sampled import asks_for_board, plan
     from ._scenario import board_kwargs, build_params
 
     p = build_params(scn)
@@ -186,11 +187,9 @@ def _precheck(args, raw, scn) -> None:
     if args.command == "simulate":
         for m in models:  # raises ValueError naming the stability bound
             q, board = _board_for(p, scn, m)
-            sampled = m == "full" and ("control_period" in board or "sensor_period" in board)
+            sampled = asks_for_board(m, board.get("control_period"), board.get("sensor_period"))
             dt = resolve_dt(q, m, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True, sampled)
             t_final, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
-            from ._sampled import plan
-
             plan(q, m, dt, t_final, board.get("control_period"), board.get("sensor_period"), board.get("delay", 0),
                  board.get("key"))
             from ._rollout import check_memory

@@ -298,11 +298,7 @@ def _check_keys(keys):
     """``((K, n) uint32 key data, the key implementation's name)``, or ``(None, None)``."""
     if keys is None:
         return None, None
-    impl = "threefry2x32"
-    if hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-        impl = str(jax.random.key_impl(keys))
-        keys = jax.random.key_data(keys)
-    a = np.asarray(keys)
+    impl, a = _sampled.key_parts(keys) if hasattr(keys, "dtype") else ("threefry2x32", np.asarray(keys))
     if a.dtype != np.uint32 or a.ndim != 2 or a.shape[0] < 1 or (impl == "threefry2x32" and a.shape[1] != 2):
         raise ValueError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
                          f"got an array of {a.dtype} {a.shape}.")
@@ -497,7 +493,7 @@ def optimize_gains(
         raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
     bounds = _check_bounds(bounds, gains)
     t_final = seconds("t_final", t_final)
-    sampled = model == "full" and (control_period is not None or sensor_period is not None)
+    sampled = _sampled.asks_for_board(model, control_period, sensor_period)
     dt = resolve_dt(params, model, "rk4", t_final, dt, False, sampled)
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
     if isinstance(cost, TrackingCost):
@@ -507,9 +503,9 @@ def optimize_gains(
                              f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
     board = tuple((k, v) for k, v in (("control_period", control_period), ("sensor_period", sensor_period),
                                       ("delay", delay)) if v is not None and (k != "delay" or v != 0))
-    if keys is not None:
-        board = board + (("key_impl", _check_keys(keys)[1]),)
     key_data, key_impl = _check_keys(keys)
+    if key_impl is not None:
+        board = board + (("key_impl", key_impl),)
     n_scen = _n_scenarios(scenarios)
     scen_params = [params.replace(**{k: float(v[i]) for k, v in scenarios.items()}) for i in range(n_scen)]
     one_key = None if key_data is None else jax.random.wrap_key_data(jnp.asarray(key_data[0]), impl=key_impl)

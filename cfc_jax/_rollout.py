@@ -90,12 +90,15 @@ def _healthy(x) -> jax.Array:
     return functools.reduce(jnp.logical_and, ok)
 
 
-def noise_without_key(p: Params, sampling) -> jax.Array:
-    """Whether noise is asked for (``sigma_F`` or ``sigma_q`` > 0) and none can be drawn (no
-    key): traced values cannot be refused beforehand, so such a run is flagged diverged at 0."""
+def start_flags(p: Params, sampling, dtype):
+    """``(bad, t_bad)`` at t = 0: not diverged, unless noise is asked for (``sigma_F`` or
+    ``sigma_q`` > 0) and none can be drawn (no key). Traced values cannot be refused
+    beforehand, so such a run is flagged diverged at 0."""
     if sampling is not None and sampling.noisy:
-        return jnp.array(False)
-    return (p.sigma_F > 0) | (p.sigma_q > 0)
+        bad = jnp.array(False)
+    else:
+        bad = (p.sigma_F > 0) | (p.sigma_q > 0)
+    return bad, jnp.where(bad, 0.0, jnp.inf).astype(dtype)
 
 
 def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=None, key=None):
@@ -158,8 +161,8 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
 
     if checkpoint:
         segment = jax.checkpoint(segment)
-    bad0 = noise_without_key(p, sampling)
-    init = (x0, bad0, jnp.where(bad0, 0.0, jnp.inf).astype(dtype), jnp.array(0, jnp.int32))
+    bad0, t_bad0 = start_flags(p, sampling, dtype)
+    init = (x0, bad0, t_bad0, jnp.array(0, jnp.int32))
     (_, bad, t_bad, _), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)
     xs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
     bad_at = jnp.concatenate([bad0[None], bad_at])
@@ -439,11 +442,11 @@ def simulate(
         raise TypeError(f"params must be a cfc_jax.Params, got {type(params).__name__}.")
     check_unbatched(params)
     t_final = seconds("t_final", t_final)
-    sampled = control_period is not None or sensor_period is not None
-    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability, sampled and model == "full")
+    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability,
+                    _sampled.asks_for_board(model, control_period, sensor_period))
     t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
     sampling = _sampled.plan(params, model, dt, t_final, control_period, sensor_period, delay, key)
-    warn_unstable_reduced(params, model)
+    warn_reduced_limits(params, model)
     n_fields = 14 if model == "reduced" else 26
     check_memory((n_seg + 1) * n_fields * jnp.zeros((), float).dtype.itemsize * 2, "the saved samples",
                  "save fewer samples (save_every)")
@@ -456,9 +459,10 @@ def simulate(
                 sampling=board)
 
 
-def warn_unstable_reduced(p: Params, model: str) -> None:
-    """Warn when the reduced model is asked for an underestimated stiffness: it shows the slow
-    manifold only, while the fast mode it leaves out is unstable (``cfc_jax.modes``)."""
+def warn_reduced_limits(p: Params, model: str) -> None:
+    """Warn when the reduced model is asked for what it leaves out: an arm model error (it has no
+    arm), or an underestimated stiffness (it shows the slow manifold only, while the fast mode
+    it leaves out is unstable, ``cfc_jax.modes``)."""
     if model == "reduced" and any(_is_concrete(v) and np.any(np.asarray(v) != 0) for v in (p.arm_error, p.payload)):
         warnings.warn("the reduced model has no arm: arm_error and payload are ignored (model='full' uses them).",
                       CfcWarning, stacklevel=3)

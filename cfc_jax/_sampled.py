@@ -113,6 +113,21 @@ def is_key(key) -> bool:
     return dtype == jnp.uint32 and shape == (2,)
 
 
+def key_parts(key) -> tuple[str, np.ndarray]:
+    """``(implementation name, uint32 key data)`` of a key or of a stack of keys (typed, or raw
+    threefry data): plain values to hash, store, and turn back into keys with
+    ``jax.random.wrap_key_data(data, impl=name)``."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return str(jax.random.key_impl(key)), np.asarray(jax.random.key_data(key))
+    return "threefry2x32", np.asarray(key)
+
+
+def asks_for_board(model: str, control_period, sensor_period) -> bool:
+    """Whether the settings run the sampled controller (the step is then bounded by the plant
+    between control instants, ``max_stable_dt(..., sampled=True)``)."""
+    return model == "full" and (control_period is not None or sensor_period is not None)
+
+
 def _noisy_params(p: Params) -> bool:
     return any(_is_concrete(v) and np.any(np.asarray(v) > 0) for v in (p.sigma_F, p.sigma_q))
 

@@ -36,10 +36,10 @@ from ._rollout import (
     auto_dt,
     check_memory,
     check_workspace,
-    noise_without_key,
     plan_steps,
     seconds,
     settle_bands,
+    start_flags,
     system,
 )
 from ._stability import max_stable_dt
@@ -147,15 +147,15 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
     from staying unbatched. With ``sampling`` (the sampled controller) the signals of each
     step are evaluated from its state before the step.
     """
-    rhs = _closed_loop.MODELS[model]
-    step = INTEGRATORS[integrator]
-    x0 = _closed_loop.initial_state(p, model)
     dtype = jnp.result_type(float)
     dt = jnp.asarray(dt, dtype)
     horizon = n_seg * save_every * dt
     t_window = (1.0 - SETTLED_WINDOW) * horizon - 0.5 * dt
-    f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
     if sampling is None:
+        rhs = _closed_loop.MODELS[model]
+        step = INTEGRATORS[integrator]
+        x0 = _closed_loop.initial_state(p, model)
+        f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
         sig_fn = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
 
         def advance(i, t, x):
@@ -183,9 +183,8 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
         return carry, carry[4]
 
     sig0 = sig_fn(jnp.zeros((), dtype), x0)
-    bad0 = noise_without_key(p, sampling)
-    init = (x0, _acc_init(sig0), bad0, jnp.where(bad0, 0.0, jnp.inf).astype(dtype), sig0["xi"],
-            jnp.array(0, jnp.int32))
+    bad0, t_bad0 = start_flags(p, sampling, dtype)
+    init = (x0, _acc_init(sig0), bad0, t_bad0, sig0["xi"], jnp.array(0, jnp.int32))
     (x_end, acc, bad, t_bad, _, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
     sig_end = sig_fn(horizon, x_end)
     acc = _acc_update(p, horizon, sig_end, acc, t_window)
@@ -430,7 +429,7 @@ def sweep(
     fixed = _fixed(params, axes)
     shape = tuple(len(v) for v in axes.values())
     total = int(np.prod(shape))
-    sampled = model == "full" and (control_period is not None or sensor_period is not None)
+    sampled = _sampled.asks_for_board(model, control_period, sensor_period)
     dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability, sampled=sampled)
     if t_final / dt > MAX_STEPS or total * t_final / dt > MAX_SAMPLE_STEPS:
         raise ValueError(
@@ -564,9 +563,8 @@ _COMPILED: dict = {}
 def _key_spec(key) -> tuple:
     """A key as ``(implementation, data)`` of plain values: hashable (the compiled program's
     cache key) and stored in the sweep's manifest."""
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        return str(jax.random.key_impl(key)), tuple(int(v) for v in np.asarray(jax.random.key_data(key)))
-    return "threefry2x32", tuple(int(v) for v in np.asarray(key))
+    impl, data = _sampled.key_parts(key)
+    return impl, tuple(int(v) for v in data)
 
 
 def _tiling(chunk: int, n_dev: int, tile: int = TILE) -> tuple[int, int]:

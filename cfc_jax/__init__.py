@@ -35,6 +35,7 @@ from ._optimize import (
     tracking_cost,
 )
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
+from ._processes import ProcessLost, start_processes
 from ._rollout import DEFAULT_DT, Rollout, check_workspace, settled, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, modes
@@ -58,6 +59,7 @@ __all__ = [
     "OptimizeResult",
     "Params",
     "ParetoFront",
+    "ProcessLost",
     "ReducedState",
     "Rollout",
     "SteadyState",
@@ -88,6 +90,7 @@ __all__ = [
     "settled",
     "simulate",
     "sincos",
+    "start_processes",
     "steady_state",
     "surface",
     "sweep",

@@ -16,6 +16,7 @@ import time
 
 from ._io import atomic_write as _atomic_write
 from ._io import check_folder, dumps, version_text
+from ._processes import ProcessLost
 
 EXAMPLES = {
     "simulate": "cfc-jax simulate --out results --set k_k=12000 --set model=full",
@@ -91,6 +92,18 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--chunk-size", type=int, default=None)
             s.add_argument("--format", choices=("npz", "netcdf"), default="npz",
                            help="netcdf: also write sweep/result.nc (CF units; needs the xarray extra)")
+            g = s.add_argument_group(
+                "devices and processes",
+                "one sweep over several processes (jax.distributed): run the same command in every process; "
+                "process 0 writes --out")
+            g.add_argument("--devices", type=int, default=None, metavar="N",
+                           help="split this process's CPU into N JAX devices (cores) that share each chunk")
+            g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
+            g.add_argument("--num-processes", type=int, metavar="N", help="number of processes")
+            g.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 .. N-1")
+            g.add_argument("--cluster", action="store_true",
+                           help="join the processes of a cluster launcher (SLURM, Open MPI, ...) that "
+                           "jax.distributed detects from the environment")
     return ap
 
 
@@ -322,6 +335,37 @@ def _xi_plot(path, grid, names, sim, cf):
     _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
+def _join(args) -> None:
+    """Host devices and the processes of a multi-process sweep, before any JAX work."""
+    explicit = [args.coordinator, args.num_processes, args.process_id]
+    if args.devices is not None and args.devices < 1:
+        raise UsageError(f"--devices must be >= 1, got {args.devices}.")
+    if args.cluster and any(v is not None for v in explicit):
+        raise UsageError("--cluster takes the processes from the launcher's environment; give it without "
+                         "--coordinator/--num-processes/--process-id.")
+    if any(v is not None for v in explicit) and any(v is None for v in explicit):
+        raise UsageError("a multi-process sweep needs --coordinator HOST:PORT, --num-processes N and "
+                         "--process-id I together (or --cluster).")
+    if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
+        raise UsageError(f"--process-id must be in 0 .. {args.num_processes - 1}, got {args.process_id}.")
+    if args.cluster or args.coordinator is not None:
+        from ._processes import start_processes
+
+        start_processes(args.coordinator, args.num_processes, args.process_id, host_devices=args.devices)
+    elif args.devices is not None:
+        from ._sweep import use_host_devices
+
+        use_host_devices(args.devices)
+
+
+def _lead() -> bool:
+    """Whether this process writes the output (always, unless it is a multi-process sweep's
+    process 1 or later)."""
+    import jax
+
+    return jax.process_index() == 0
+
+
 def sweep_cmd(args, raw, scn) -> dict:
     import numpy as np
 
@@ -335,6 +379,11 @@ def sweep_cmd(args, raw, scn) -> dict:
                         chunk_size=args.chunk_size, out=os.path.join(args.out, "sweep"),
                         progress=None if not args.quiet else False, integrator=scn["integrator"],
                         **board_kwargs(scn))
+    if not _lead():
+        import jax
+
+        return {"text": [f"cfc-jax sweep: process {jax.process_index()} of {jax.process_count()} done "
+                         f"({res.info['computed']} combinations computed by all); process 0 writes {args.out}"]}
     names = list(grid)
     idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
     plot = os.path.join(args.out, "xi_ss.png")
@@ -514,6 +563,8 @@ def _run_command(args) -> dict:
         _x64(args)
         summary = reproduce_cmd(args)
     else:
+        if args.command == "sweep" and not args.print_config:
+            _join(args)  # before any JAX work, which reading the scenario may start
         raw, scn = _scenario(args)
         if args.command == "simulate":  # record what runs, so --config out/scenario.toml reruns it
             models = _simulate_models(args, raw, scn)
@@ -525,7 +576,8 @@ def _run_command(args) -> dict:
             return {}
         _x64(args)
         _precheck(args, raw, scn)
-        _prepare_out(args.out, text, args.force)
+        if _lead():  # in a multi-process sweep, process 0 alone writes --out
+            _prepare_out(args.out, text, args.force)
         summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
             args, raw, scn)
     return summary
@@ -552,7 +604,7 @@ def main(argv=None) -> int:
         ours = [str(w.message) for w in caught if issubclass(w.category, CfcWarning)]
         if ours:
             summary["warnings"] = ours
-        if summary and args.command != "info":  # summary.json last: its presence marks a finished run
+        if summary and args.command != "info" and _lead():  # summary.json last: marks a finished run
             _atomic_write(os.path.join(args.out, "summary.json"),
                           dumps({k: v for k, v in summary.items() if k != "text"}, indent=2, default=str) + "\n")
     except (ScenarioError, UsageError, ValueError) as e:
@@ -563,6 +615,12 @@ def main(argv=None) -> int:
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         print(f"cfc-jax {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
+    except ProcessLost as e:
+        # another process died: this one's collectives are broken, and JAX's exit handler
+        # would wait for the lost process (up to its heartbeat timeout); what was finished is stored
+        print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(1)
     except ScriptFailed as e:
         print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
         return 1

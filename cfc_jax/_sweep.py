@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_loop, _sampled
+from . import _closed_loop, _processes, _sampled
 from ._closed_form import peak_rate, steady_state
 from ._environment import in_defect
 from ._integrators import INTEGRATORS
@@ -404,6 +404,15 @@ def sweep(
         samples (common random numbers, so that neighbouring gains are compared on the
         same noise); for a Monte Carlo over keys, sweep once per key.
 
+    Over several processes: after ``jax.distributed.initialize(...)`` (or
+    ``cfc_jax.start_processes``) make the same call on every process. The missing chunks
+    are divided among the processes round by round, each computed on its process's local
+    devices; every process returns the whole result, equal bit for bit to a one-process
+    sweep; only process 0 touches ``out`` (which a later run, with any number of
+    processes, resumes). Processes given different grids, parameters or code are refused;
+    if one dies, the others stop with ``ProcessLost`` at the next round and a rerun
+    computes what is missing. See ``cfc_jax._processes`` for the design.
+
     Before any work the size of the job is estimated: a step count beyond what one
     run can take, more than ``MAX_SAMPLE_STEPS`` sample-steps, or a chunk that would
     not fit in free memory is refused with the figure.
@@ -476,62 +485,103 @@ def sweep(
         code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
               "jaxlib": code["jaxlib"]},
     )
-    ident_sha = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
-    if out is not None:
+    ident_text = json.dumps(identity, sort_keys=True)
+    ident_sha = hashlib.sha256(ident_text.encode()).hexdigest()
+    rank, n_proc = _processes.rank()
+    lead = rank == 0  # the process that reads and writes the store
+    if n_proc > 1:
+        local = set(jax.local_devices())
+        if any(d not in local for d in devices):
+            raise ValueError("devices must be this process's own (jax.local_devices()) in a multi-process sweep.")
+        _processes.agree(ident_text, "sweep")
+    if out is not None and lead:
         _check_out_folder(out)
     if _plan_only:  # every check passed; the CLI asks this before it writes anything
         return None
     chunk_dir = None
-    if out is not None:
+    if out is not None and lead:
         chunk_dir = _open_store(out, identity, n_chunks, total, code, force)
+
+    results = {k: np.empty(total, dtype=bool if k in BOOL_METRICS else float) for k in METRIC_UNITS}
+    names = list(METRIC_UNITS)
+
+    def bounds(c):
+        return c * chunk, min(total, (c + 1) * chunk)
+
+    def unpack(block, c):  # one chunk's rows of the packed (rows, metric) table
+        lo, hi = bounds(c)
+        for j, k in enumerate(names):
+            results[k][lo:hi] = block[: hi - lo, j]
+
+    stored = np.zeros(n_chunks, dtype=bool)
+    for c in range(n_chunks) if chunk_dir is not None else ():
+        path = os.path.join(chunk_dir, f"{c:06d}.npz")
+        if os.path.exists(path):
+            lo, hi = bounds(c)
+            got = _read_chunk(path, ident_sha, hi - lo, c)
+            for k in names:
+                results[k][lo:hi] = got[k]
+            stored[c] = True
+    if n_proc > 1:  # what process 0 found in the store, on every process
+        stored = _processes.broadcast_bits(stored.astype(np.float64)) > 0
+    todo = [c for c in range(n_chunks) if not stored[c]]
 
     # flat combination table, then one compiled program for all chunks
     mesh_idx = np.indices(shape).reshape(len(shape), -1)
     columns_all = {k: axes[k][mesh_idx[i]] for i, k in enumerate(axes)}
-    batched_fn = _compiled_metrics(params, tuple(axes), tuple(devices), tile, model=model, integrator=integrator,
-                                   dt=dt, n_seg=n_seg, save_every=save_every, **board)
+    batched_fn = None if not todo else _compiled_metrics(
+        params, tuple(axes), tuple(devices), tile, model=model, integrator=integrator,
+        dt=dt, n_seg=n_seg, save_every=save_every, **board)
     sharding = None
     if n_dev > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
-    results = {k: np.empty(total, dtype=bool if k in BOOL_METRICS else float) for k in METRIC_UNITS}
-    bar = Progress(total, progress, "sweep", "combinations")
+    bar = Progress(total, progress if lead else False, "sweep", "combinations")
+    done = int(sum(bounds(c)[1] - bounds(c)[0] for c in range(n_chunks) if stored[c]))
+    if done:
+        bar.update(done, skipped=True)
     t0 = time.perf_counter()
     computed = 0
-    for c in range(n_chunks):
-        lo, hi = c * chunk, min(total, (c + 1) * chunk)
-        path = None if chunk_dir is None else os.path.join(chunk_dir, f"{c:06d}.npz")
-        if path is not None and os.path.exists(path):
-            stored = _read_chunk(path, ident_sha, hi - lo, c)
-            for k in METRIC_UNITS:
-                results[k][lo:hi] = stored[k]
-            bar.update(hi, skipped=True)
-            continue
-        idx = np.arange(lo, lo + batch).clip(max=total - 1)  # pad with the last combination
-        cols = {k: jnp.asarray(v[idx], dtype=dtype) for k, v in columns_all.items()}
-        if sharding is not None:
-            cols = {k: jax.device_put(v, sharding) for k, v in cols.items()}
-        m = jax.device_get(jax.block_until_ready(batched_fn(cols)))
-        for k in METRIC_UNITS:
-            results[k][lo:hi] = np.asarray(m[k])[: hi - lo]
-        if path is not None:
-            write_npz(path, identity_sha256=np.array(ident_sha), chunk_index=np.array(c),
-                      **{k: results[k][lo:hi] for k in METRIC_UNITS})
-        computed += hi - lo
-        bar.update(hi)
+    # Round r: process i computes the i-th chunk of todo[r * n_proc:]; one gather per round.
+    for r in range(0, len(todo), n_proc):
+        part = todo[r:r + n_proc]
+        block = np.zeros((chunk, len(names)))
+        if rank < len(part):
+            lo, hi = bounds(part[rank])
+            idx = np.arange(lo, lo + batch).clip(max=total - 1)  # pad with the last combination
+            cols = {k: jnp.asarray(v[idx], dtype=dtype) for k, v in columns_all.items()}
+            if sharding is not None:
+                cols = {k: jax.device_put(v, sharding) for k, v in cols.items()}
+            m = jax.device_get(jax.block_until_ready(batched_fn(cols)))
+            for j, k in enumerate(names):
+                block[: hi - lo, j] = np.asarray(m[k])[: hi - lo]
+        blocks = _processes.gather_bits(block) if n_proc > 1 else block[None]
+        for i, c in enumerate(part):
+            unpack(blocks[i], c)
+            lo, hi = bounds(c)
+            if chunk_dir is not None:
+                write_npz(os.path.join(chunk_dir, f"{c:06d}.npz"), identity_sha256=np.array(ident_sha),
+                          chunk_index=np.array(c), **{k: results[k][lo:hi] for k in names})
+            computed += hi - lo
+            done += hi - lo
+        bar.update(done)
     bar.close()
+    if n_proc > 1 and stored.any():  # the stored chunks, read by process 0, on every process
+        table = _processes.broadcast_bits(np.stack([results[k] for k in names], axis=1).astype(np.float64))
+        for c in np.flatnonzero(stored):
+            unpack(table[bounds(c)[0]:], c)
     wall = time.perf_counter() - t0
 
     metrics = {k: v.reshape(shape) for k, v in results.items()}
     cf = _closed_form_grid(params, axes, shape)
     units = {**{k: UNITS[k] for k in axes}, **METRIC_UNITS}
     info = dict(
-        identity, n_combinations=total, n_chunks=n_chunks, devices=[str(d) for d in devices],
+        identity, n_combinations=total, n_chunks=n_chunks, devices=[str(d) for d in devices], processes=n_proc,
         dt_bound=bound, wall_s=wall, computed=computed, jax=jax.__version__, commit=code["commit"],
     )
     res = SweepResult(dict(axes), metrics, cf, units, info)
-    if out is not None:
+    if out is not None and lead:
         res.save(os.path.join(out, "result.npz"))
     return res
 

@@ -1,0 +1,102 @@
+"""Sweeps past one process: the helpers ``sweep`` uses when ``jax.distributed`` runs.
+
+After ``jax.distributed.initialize(...)`` (or ``cfc_jax.start_processes``, which also splits
+each process's CPU into host devices) every process makes the same ``cfc_jax.sweep`` call.
+The sweep divides its store's chunks among the processes, round by round: in each round
+process ``i`` computes the ``i``-th chunk still missing on its own local devices, and then
+one all-gather gives every process the round's results (JAX's CPU collectives:
+``jax_cpu_collectives_implementation = "gloo"``, the default of jax 0.10, which
+``start_processes`` sets where it is off). Process 0 alone reads and writes the store.
+
+Why chunks by process index rather than one global batch sharded over a mesh of all
+processes' devices:
+
+* a chunk is the unit the store already resumes by, computed by the same compiled program
+  whatever the process or device count, so the results equal a one-process sweep bit for
+  bit and any later run (one process or many) resumes the store;
+* no collective runs inside the compiled step, so the programs are the one-process ones and
+  a slow or lost process costs at most the round in flight (what is stored is kept);
+* the store needs no shared file system: process 0 writes it.
+
+The rounds keep the processes in step (one gather per chunk of seconds of work); if a
+process dies the others' next gather fails, they stop with an error that says so, and a rerun
+of the same command (with any number of processes) computes only the missing chunks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+
+def start_processes(coordinator: str | None = None, num_processes: int | None = None,
+                    process_id: int | None = None, host_devices: int | None = None) -> None:
+    """Join a multi-process run: ``host_devices`` CPU devices in this process (see
+    ``use_host_devices``), then ``jax.distributed.initialize(coordinator, num_processes,
+    process_id)``. With the three left ``None``, JAX detects a cluster launcher's
+    environment (SLURM, Open MPI, ...). Must come before any JAX computation."""
+    import jax
+
+    from ._sweep import use_host_devices
+
+    if host_devices is not None:
+        use_host_devices(int(host_devices))
+    if jax.config.jax_cpu_collectives_implementation in (None, "", "none"):
+        # processes exchange results through CPU collectives; gloo ships with jaxlib
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if (coordinator is None) != (num_processes is None) or (coordinator is None) != (process_id is None):
+        raise ValueError("give the coordinator (HOST:PORT), the number of processes and this process's id "
+                         "together, or none of them (a cluster launcher's environment).")
+    if num_processes is not None and not 0 <= int(process_id) < int(num_processes):
+        raise ValueError(f"process_id must be in 0 .. {int(num_processes) - 1}, got {process_id}.")
+    jax.distributed.initialize(coordinator, None if num_processes is None else int(num_processes),
+                               None if process_id is None else int(process_id))
+
+
+def rank() -> tuple[int, int]:
+    """``(process index, process count)``."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+class ProcessLost(RuntimeError):
+    """Another process of a multi-process sweep stopped (killed, crashed, preempted)."""
+
+
+def _gather(block: np.ndarray) -> np.ndarray:
+    """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index."""
+    from jax.experimental import multihost_utils
+
+    try:
+        return np.asarray(multihost_utils.process_allgather(block, tiled=False))
+    except Exception as e:  # gloo reports a lost peer as an XlaRuntimeError / ValueError
+        raise ProcessLost(
+            f"a process of this multi-process sweep stopped ({type(e).__name__}: {str(e).splitlines()[0][:200]}). "
+            "The chunks finished so far are in the store; rerun the same command on every process (or in "
+            "one) to compute the rest.") from None
+
+
+def gather_bits(block: np.ndarray) -> np.ndarray:
+    """All processes' float64 ``block`` (same shape everywhere), stacked by process index,
+    moved as their bits (uint32 pairs), so nothing is rounded whatever JAX's dtype mode."""
+    block = np.ascontiguousarray(block, dtype=np.float64)
+    out = _gather(block.view(np.uint32))
+    return np.ascontiguousarray(out).view(np.float64)
+
+
+def broadcast_bits(block: np.ndarray) -> np.ndarray:
+    """Process 0's float64 ``block`` on every process (same shape everywhere), bit for bit."""
+    return gather_bits(block)[0]
+
+
+def agree(text: str, what: str) -> None:
+    """Refuse (on every process alike) when the processes do not all pass the same ``text``."""
+    digest = np.frombuffer(hashlib.sha256(text.encode()).digest(), dtype=np.uint32).copy()
+    all_ = _gather(digest)
+    differ = [i for i in range(all_.shape[0]) if not np.array_equal(all_[i], all_[0])]
+    if differ:
+        raise ValueError(f"the processes do not run the same {what}: process(es) {differ} differ from process 0 "
+                         "(grid, parameters, model, step, chunk size, code or dtype). Give every process the same "
+                         "command.")

@@ -1,0 +1,170 @@
+"""One sweep over several processes (jax.distributed on this machine's CPU, gloo collectives):
+equal bit for bit to the one-process sweep, resumable after a process is killed."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import cfc_jax
+from cfc_jax._sweep import METRIC_UNITS
+
+METRICS = tuple(METRIC_UNITS)
+GRID = {"k_k": [5000.0, 12000.0, 20000.0, 40000.0], "k_c": [200.0, 280.0, 330.0, 400.0, 500.0],
+        "h": [0.0, 1e-3]}  # 40 combinations: 3 chunks of 16
+T_FINAL = 1.0
+CLI_GRID = ["--grid", "k_k=5000:40000:8", "--grid", "k_c=200:400:8"]  # 64 combinations: 4 chunks of 16
+
+WORKER = """
+import sys
+import numpy as np
+import cfc_jax
+pid, n, port, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+cfc_jax.start_processes(f"127.0.0.1:{port}", n, pid)
+import jax
+jax.config.update("jax_enable_x64", True)
+grid = {k: np.array(v) for k, v in GRID.items()}
+res = cfc_jax.sweep(cfc_jax.paper_params(), grid, t_final=T_FINAL, chunk_size=16, progress=False,
+                    out=out + "/store")
+np.savez(f"{out}/result_{pid}.npz", processes=res.info["processes"], computed=res.info["computed"],
+         **{k: getattr(res, k) for k in res.metrics})
+"""
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(cmds, cwd, env=None):
+    logs = [open(os.path.join(cwd, f"log_{i}.txt"), "w") for i in range(len(cmds))]
+    procs = [subprocess.Popen(c, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, env=env) for c, f in zip(cmds, logs)]
+    return procs, logs
+
+
+def _finish(procs, logs, timeout=240):
+    rcs = []
+    for p in procs:
+        try:
+            rcs.append(p.wait(timeout=timeout))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rcs.append(p.wait())
+    for f in logs:
+        f.close()
+    return rcs
+
+
+def _log(cwd, i):
+    with open(os.path.join(cwd, f"log_{i}.txt")) as f:
+        return f.read()
+
+
+def _same_bits(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+@pytest.fixture(scope="module")
+def one_process():
+    grid = {k: np.array(v) for k, v in GRID.items()}
+    return cfc_jax.sweep(cfc_jax.paper_params(), grid, t_final=T_FINAL, chunk_size=16, progress=False)
+
+
+def test_three_processes_equal_one_process_on_every_process(tmp_path, one_process):
+    script = tmp_path / "worker.py"
+    script.write_text(f"GRID = {GRID!r}\nT_FINAL = {T_FINAL!r}\n" + WORKER)
+    port = _port()
+    procs, logs = _launch([[sys.executable, str(script), str(i), "3", str(port), str(tmp_path)] for i in range(3)],
+                          tmp_path)
+    rcs = _finish(procs, logs)
+    assert rcs == [0, 0, 0], [_log(tmp_path, i)[-2000:] for i in range(3)]
+    for i in range(3):  # every process returns the whole result
+        got = np.load(tmp_path / f"result_{i}.npz")
+        assert int(got["processes"]) == 3 and int(got["computed"]) == 40
+        for k in METRICS:
+            assert _same_bits(got[k], getattr(one_process, k)), (i, k)
+    # process 0 wrote the store; a one-process rerun finds every chunk and computes nothing
+    again = cfc_jax.sweep(cfc_jax.paper_params(), {k: np.array(v) for k, v in GRID.items()}, t_final=T_FINAL,
+                          chunk_size=16, progress=False, out=str(tmp_path / "store"))
+    assert again.info["computed"] == 0
+    assert _same_bits(again.xi_ss, one_process.xi_ss)
+
+
+def _cli(out, *extra):
+    return [sys.executable, "-m", "cfc_jax", "sweep", *CLI_GRID, "--set", "t_final=4", "--set", "dt=1e-4", "--chunk-size", "16",
+            "--quiet", "--out", out, *extra]
+
+
+def _chunks(path):
+    return sorted(f for f in os.listdir(path) if f.endswith(".npz")) if os.path.isdir(path) else []
+
+
+def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
+    """``cfc-jax sweep`` on two processes: process 1 is killed mid-sweep, process 0 stops
+    with one line naming the cause, a two-process rerun computes only the missing chunks,
+    and the result equals a one-process CLI sweep bit for bit."""
+    out = str(tmp_path / "two")
+    chunks = os.path.join(out, "sweep", "chunks")
+    port = _port()
+    procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                                "--process-id", str(i)) for i in range(2)], tmp_path)
+    deadline = time.time() + 180
+    while time.time() < deadline and not _chunks(chunks) and procs[1].poll() is None:
+        time.sleep(0.005)
+    procs[1].send_signal(signal.SIGKILL)
+    rcs = _finish(procs, logs, timeout=120)
+    kept = _chunks(chunks)
+    assert 0 < len(kept) < 4, (kept, _log(tmp_path, 0)[-2000:])  # killed mid-sweep
+    assert rcs[0] == 1, _log(tmp_path, 0)[-2000:]
+    assert "a process of this multi-process sweep stopped" in _log(tmp_path, 0)
+    assert not os.path.exists(os.path.join(out, "summary.json"))
+
+    port = _port()
+    procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                                "--process-id", str(i)) for i in range(2)], tmp_path)
+    assert _finish(procs, logs) == [0, 0], _log(tmp_path, 0)[-2000:]
+    assert f"{64 - 16 * len(kept)} computed now" in _log(tmp_path, 0)
+    assert "process 1 of 2 done" in _log(tmp_path, 1)
+
+    single = str(tmp_path / "one")
+    done = subprocess.run(_cli(single), capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    a = np.load(os.path.join(out, "sweep", "result.npz"))
+    b = np.load(os.path.join(single, "sweep", "result.npz"))
+    for k in a.files:
+        if k.startswith("metric:"):
+            assert _same_bits(a[k], b[k]), k
+
+
+def test_processes_that_disagree_are_refused(tmp_path):
+    """Two processes given different grids stop with one line each, before any chunk."""
+    port = _port()
+    out = str(tmp_path / "o")
+    cmds = [_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0"),
+            _cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1",
+                 "--grid", "h=0,0.001")]
+    procs, logs = _launch(cmds, tmp_path)
+    assert _finish(procs, logs) == [2, 2]
+    for i in range(2):
+        assert "the processes do not run the same sweep" in _log(tmp_path, i)
+    assert not _chunks(os.path.join(out, "sweep", "chunks"))
+
+
+@pytest.mark.parametrize("extra, msg", [
+    (["--coordinator", "127.0.0.1:1"], "together"),
+    (["--cluster", "--num-processes", "2"], "--cluster takes"),
+    (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id must be"),
+    (["--devices", "0"], "--devices must be"),
+])
+def test_cli_process_options_refused(tmp_path, extra, msg):
+    from cfc_jax._cli import main
+
+    assert main(["sweep", *CLI_GRID, "--out", str(tmp_path / "o"), *extra]) == 2
+    assert not os.path.exists(tmp_path / "o")

@@ -6,6 +6,10 @@ Reduced model, every metric, float64, dt = 1e-3 s, the grid of ``sweep_speed.py`
 process first runs a one-chunk sweep of the same shape (the compile), then the timed one:
 ``run_s`` is the timed sweep's wall time on process 0 (chunks plus the per-round gathers),
 ``start_s`` the time to import JAX and join the processes, ``compile_s`` the warm-up's.
+"pinned": each process restricted to its own core (``os.sched_setaffinity``, what
+``taskset`` or SLURM's ``srun --cpu-bind=cores`` do); unpinned, each XLA process keeps more
+than one thread busy (1.4 cores of CPU time per core of wall time measured here) and two of
+them on two cores slow each other down.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 def worker(args):
     t0 = time.perf_counter()
+    if args.pin:  # this process's share of the cores, as taskset or srun --cpu-bind=cores gives
+        cores = sorted(os.sched_getaffinity(0))
+        share = len(cores) // args.n
+        os.sched_setaffinity(0, cores[args.rank * share:(args.rank + 1) * share])
     import cfc_jax
 
     if args.n > 1:
@@ -42,8 +50,10 @@ def worker(args):
     kw = dict(model="reduced", t_final=args.steps * 1e-3, dt=1e-3, progress=False, chunk_size=args.chunk)
     start = time.perf_counter() - t0
     t0 = time.perf_counter()
-    # one combination, padded to a chunk: the same compiled program as the timed sweep
-    cfc_jax.sweep(p, {k: v[:1] for k, v in grid.items()}, **kw)
+    # one chunk for every process (each compiles its program here, not in the timed sweep)
+    per_k_e = int(np.prod([len(v) for k, v in grid.items() if k != "k_e"]))
+    warm = dict(grid, k_e=grid["k_e"][: -(-args.n * args.chunk // per_k_e)])
+    cfc_jax.sweep(p, warm, **kw)
     compile_s = time.perf_counter() - t0
     res = cfc_jax.sweep(p, grid, **kw)
     if args.rank == 0:
@@ -66,6 +76,7 @@ def main(argv=None):
     ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--devices", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--save", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--pin", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         return worker(args)
@@ -75,11 +86,12 @@ def main(argv=None):
     import numpy as np
     from _util import append_results, git_rev, machine, print_table
 
-    configs = [("1 process x 1 device", 1, 1), ("2 processes x 1 device", 2, 1), ("1 process x 2 devices", 1, 2)]
+    configs = [("1 process x 1 device", 1, 1, False), ("2 processes x 1 device", 2, 1, False),
+               ("2 processes x 1 device, pinned", 2, 1, True), ("1 process x 2 devices", 1, 2, False)]
     rows, saved = [], {}
     tmp = tempfile.mkdtemp(prefix="cfc_jax_processes_")
     common = ["--combinations", str(args.combinations), "--steps", str(args.steps), "--chunk", str(args.chunk)]
-    for label, n, d in configs:
+    for label, n, d, pin in configs:
         best = None
         for rep in range(args.repeats):
             with socket.socket() as s:
@@ -88,7 +100,8 @@ def main(argv=None):
             save = os.path.join(tmp, f"{n}x{d}.npz")
             procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", "--rank", str(i),
                                        "--n", str(n), "--port", str(port), "--devices", str(d), "--save", save,
-                                       *common], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                                       *common, *(["--pin"] if pin else [])],
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
                      for i in range(n)]
             outs = [p.communicate()[0] for p in procs]
             if any(p.returncode for p in procs):
@@ -97,7 +110,7 @@ def main(argv=None):
             if best is None or r["run_s"] < best["run_s"]:
                 best = r
         saved[label] = dict(np.load(save))
-        rows.append(dict(config=label, processes=n, devices_per_process=d, **best,
+        rows.append(dict(config=label, processes=n, devices_per_process=d, pinned=pin, **best,
                          Msps=best["combinations"] * args.steps / best["run_s"] / 1e6))
         print_table(rows[-1:], list(rows[-1]))
     ref = saved[configs[0][0]]

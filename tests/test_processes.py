@@ -109,7 +109,7 @@ def _chunks(path):
 def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
     """``cfc-jax sweep`` on two processes: process 1 is killed mid-sweep, process 0 stops
     with one line naming the cause, a two-process rerun computes only the missing chunks,
-    and the result equals a one-process CLI sweep bit for bit."""
+    and the result equals a one-process CLI sweep (on two host devices) bit for bit."""
     out = str(tmp_path / "two")
     chunks = os.path.join(out, "sweep", "chunks")
     port = _port()
@@ -134,7 +134,7 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
     assert "process 1 of 2 done" in _log(tmp_path, 1)
 
     single = str(tmp_path / "one")
-    done = subprocess.run(_cli(single), capture_output=True, text=True, timeout=240)
+    done = subprocess.run(_cli(single, "--devices", "2"), capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     a = np.load(os.path.join(out, "sweep", "result.npz"))
     b = np.load(os.path.join(single, "sweep", "result.npz"))

@@ -101,6 +101,8 @@ def _parser() -> argparse.ArgumentParser:
             g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
             g.add_argument("--num-processes", type=int, metavar="N", help="number of processes")
             g.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 .. N-1")
+            g.add_argument("--join-timeout", type=float, default=None, metavar="S",
+                           help="seconds to wait for every process to join (default 300, JAX's); then JAX aborts")
             g.add_argument("--cluster", action="store_true",
                            help="join the processes of a cluster launcher (SLURM, Open MPI, ...) that "
                            "jax.distributed detects from the environment")
@@ -335,8 +337,7 @@ def _xi_plot(path, grid, names, sim, cf):
     _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
-def _join(args) -> None:
-    """Host devices and the processes of a multi-process sweep, before any JAX work."""
+def _check_process_args(args) -> None:
     explicit = [args.coordinator, args.num_processes, args.process_id]
     if args.devices is not None and args.devices < 1:
         raise UsageError(f"--devices must be >= 1, got {args.devices}.")
@@ -348,10 +349,25 @@ def _join(args) -> None:
                          "--process-id I together (or --cluster).")
     if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
         raise UsageError(f"--process-id must be in 0 .. {args.num_processes - 1}, got {args.process_id}.")
+    if args.join_timeout is not None and args.join_timeout < 1:
+        raise UsageError(f"--join-timeout must be >= 1 s, got {args.join_timeout}.")
+    if args.coordinator is not None and (":" not in args.coordinator or not args.coordinator.rsplit(":", 1)[1].isdigit()):
+        raise UsageError(f"--coordinator {args.coordinator!r}: expected HOST:PORT.")
+
+
+def _join(args) -> None:
+    """Host devices and the processes of a multi-process sweep, before any JAX work."""
     if args.cluster or args.coordinator is not None:
         from ._processes import start_processes
 
-        start_processes(args.coordinator, args.num_processes, args.process_id, host_devices=args.devices)
+        timeout = 300 if args.join_timeout is None else args.join_timeout
+        if not args.quiet:
+            who = "the cluster's processes" if args.cluster else (
+                f"process {args.process_id} of {args.num_processes}, coordinator {args.coordinator}")
+            print(f"cfc-jax sweep: joining {who} (JAX waits up to {timeout:g} s for all of them, then aborts)",
+                  file=sys.stderr, flush=True)
+        start_processes(args.coordinator, args.num_processes, args.process_id, host_devices=args.devices,
+                        timeout=timeout)
     elif args.devices is not None:
         from ._sweep import use_host_devices
 
@@ -382,8 +398,13 @@ def sweep_cmd(args, raw, scn) -> dict:
     if not _lead():
         import jax
 
-        return {"text": [f"cfc-jax sweep: process {jax.process_index()} of {jax.process_count()} done "
-                         f"({res.info['computed']} combinations computed by all); process 0 writes {args.out}"]}
+        mine = {"process": jax.process_index(), "processes": jax.process_count(),
+                "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
+                "wall_s": res.info["wall_s"], "results_written_by": 0}
+        mine["text"] = [f"cfc-jax sweep: process {mine['process']} of {mine['processes']} done "
+                        f"({mine['computed']} combinations computed by all); process 0 writes the results "
+                        "to its --out"]
+        return mine
     names = list(grid)
     idx = tuple(slice(None) if i < 2 else 0 for i in range(len(names)))
     plot = os.path.join(args.out, "xi_ss.png")
@@ -563,8 +584,10 @@ def _run_command(args) -> dict:
         _x64(args)
         summary = reproduce_cmd(args)
     else:
-        if args.command == "sweep" and not args.print_config:
-            _join(args)  # before any JAX work, which reading the scenario may start
+        if args.command == "sweep":
+            _check_process_args(args)
+            if not args.print_config:
+                _join(args)  # before any JAX work, which reading the scenario may start
         raw, scn = _scenario(args)
         if args.command == "simulate":  # record what runs, so --config out/scenario.toml reruns it
             models = _simulate_models(args, raw, scn)
@@ -576,7 +599,11 @@ def _run_command(args) -> dict:
             return {}
         _x64(args)
         _precheck(args, raw, scn)
-        if _lead():  # in a multi-process sweep, process 0 alone writes --out
+        if args.command == "sweep":  # process 0 alone writes --out; its refusal stops every process
+            from ._processes import shared
+
+            shared(lambda: _prepare_out(args.out, text, args.force), "sweep")
+        else:
             _prepare_out(args.out, text, args.force)
         summary = {"simulate": simulate_cmd, "sweep": sweep_cmd, "optimize": optimize_cmd}[args.command](
             args, raw, scn)

@@ -195,8 +195,11 @@ class Progress:
 
     def update(self, done: int, skipped: bool = False, extra: str = "") -> None:
         if self._bar is not None:
-            if skipped:  # loaded work: moves the bar, not the rate (tqdm's rate follows update())
+            if skipped:  # loaded work: moves the bar, not the rate (counted from here on)
                 self._bar.n = done
+                if not self._bar.disable:  # (a disabled tqdm has no clock)
+                    self._bar.initial = self._bar.last_print_n = done
+                    self._bar.start_t = self._bar.last_print_t = time.time()  # tqdm's clock
             else:
                 self._bar.update(done - self._bar.n)
             if extra:

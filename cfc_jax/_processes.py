@@ -31,11 +31,15 @@ import numpy as np
 
 
 def start_processes(coordinator: str | None = None, num_processes: int | None = None,
-                    process_id: int | None = None, host_devices: int | None = None) -> None:
+                    process_id: int | None = None, host_devices: int | None = None, timeout: float = 300) -> None:
     """Join a multi-process run: ``host_devices`` CPU devices in this process (see
     ``use_host_devices``), then ``jax.distributed.initialize(coordinator, num_processes,
     process_id)``. With the three left ``None``, JAX detects a cluster launcher's
-    environment (SLURM, Open MPI, ...). Must come before any JAX computation."""
+    environment (SLURM, Open MPI, ...). Must come before any JAX computation.
+
+    ``timeout`` [s]: how long JAX waits for every process to join (its
+    ``initialization_timeout``); past it, JAX aborts the process (a C++ fatal error, not an
+    exception). Two processes given the same id abort the same way."""
     import jax
 
     from ._sweep import use_host_devices
@@ -51,7 +55,8 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
     if num_processes is not None and not 0 <= int(process_id) < int(num_processes):
         raise ValueError(f"process_id must be in 0 .. {int(num_processes) - 1}, got {process_id}.")
     jax.distributed.initialize(coordinator, None if num_processes is None else int(num_processes),
-                               None if process_id is None else int(process_id))
+                               None if process_id is None else int(process_id),
+                               initialization_timeout=max(1, int(round(timeout))))
 
 
 def rank() -> tuple[int, int]:
@@ -67,15 +72,25 @@ class ProcessLost(RuntimeError):
 
 def _gather(block: np.ndarray) -> np.ndarray:
     """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index."""
+    import os
+    import sys
+
     from jax.experimental import multihost_utils
 
+    # gloo announces its first connection on stdout; stdout is the CLI's summary (--json)
+    sys.stdout.flush()
+    saved = os.dup(1)
     try:
+        os.dup2(2, 1)
         return np.asarray(multihost_utils.process_allgather(block, tiled=False))
     except Exception as e:  # gloo reports a lost peer as an XlaRuntimeError / ValueError
         raise ProcessLost(
             f"a process of this multi-process sweep stopped ({type(e).__name__}: {str(e).splitlines()[0][:200]}). "
             "The chunks finished so far are in the store; rerun the same command on every process (or in "
             "one) to compute the rest.") from None
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def gather_bits(block: np.ndarray) -> np.ndarray:
@@ -100,3 +115,36 @@ def agree(text: str, what: str) -> None:
         raise ValueError(f"the processes do not run the same {what}: process(es) {differ} differ from process 0 "
                          "(grid, parameters, model, step, chunk size, code or dtype). Give every process the same "
                          "command.")
+
+
+MESSAGE_BYTES = 1024
+
+
+def shared(fn, what: str, lead_only: bool = True):
+    """Run ``fn()`` (on process 0 only, with ``lead_only``) and share the outcome: if it
+    raised on any process, every process raises (the failing one its own exception, the
+    others a ``ValueError`` quoting it), so no process waits at a later gather for one that
+    has given up. Returns ``fn()``'s value where it ran, else ``None``. In a one-process run
+    it is ``fn()``."""
+    idx, n = rank()
+    if n == 1:
+        return fn()
+    err, out = None, None
+    if idx == 0 or not lead_only:
+        try:
+            out = fn()
+        except Exception as e:  # shared below, then raised again here
+            err = e
+    text = "" if err is None else f"{type(err).__name__}: {err}"
+    raw = text.encode("utf-8")[: MESSAGE_BYTES - 4]
+    buf = np.zeros(MESSAGE_BYTES // 4 + 1, dtype=np.uint32)
+    buf[0] = 0 if err is None else 1 + len(raw)
+    buf.view(np.uint8)[4:4 + len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+    all_ = _gather(buf)
+    if err is not None:
+        raise err
+    for i in range(n):
+        if all_[i, 0]:
+            msg = all_[i].view(np.uint8)[4:4 + int(all_[i, 0]) - 1].tobytes().decode("utf-8", "replace")
+            raise ValueError(f"process {i} of this multi-process {what} stopped: {msg}")
+    return out

@@ -494,13 +494,12 @@ def sweep(
         if any(d not in local for d in devices):
             raise ValueError("devices must be this process's own (jax.local_devices()) in a multi-process sweep.")
         _processes.agree(ident_text, "sweep")
-    if out is not None and lead:
-        _check_out_folder(out)
+    # Process 0 alone touches the store; what it refuses, every process refuses (shared),
+    # so none waits at a gather for one that has stopped.
+    # (every process makes the same collective calls whatever its own ``out``)
+    _processes.shared(lambda: None if out is None else _check_out_folder(out), "sweep")
     if _plan_only:  # every check passed; the CLI asks this before it writes anything
         return None
-    chunk_dir = None
-    if out is not None and lead:
-        chunk_dir = _open_store(out, identity, n_chunks, total, code, force)
 
     results = {k: np.empty(total, dtype=bool if k in BOOL_METRICS else float) for k in METRIC_UNITS}
     names = list(METRIC_UNITS)
@@ -513,15 +512,23 @@ def sweep(
         for j, k in enumerate(names):
             results[k][lo:hi] = block[: hi - lo, j]
 
-    stored = np.zeros(n_chunks, dtype=bool)
-    for c in range(n_chunks) if chunk_dir is not None else ():
-        path = os.path.join(chunk_dir, f"{c:06d}.npz")
-        if os.path.exists(path):
-            lo, hi = bounds(c)
-            got = _read_chunk(path, ident_sha, hi - lo, c)
-            for k in names:
-                results[k][lo:hi] = got[k]
-            stored[c] = True
+    def open_store():  # the folder, and the chunks already in it (read into results)
+        if out is None:
+            return None, np.zeros(n_chunks, dtype=bool)
+        folder = _open_store(out, identity, n_chunks, total, code, force)
+        found = np.zeros(n_chunks, dtype=bool)
+        for c in range(n_chunks):
+            path = os.path.join(folder, f"{c:06d}.npz")
+            if os.path.exists(path):
+                lo, hi = bounds(c)
+                got = _read_chunk(path, ident_sha, hi - lo, c)
+                for k in names:
+                    results[k][lo:hi] = got[k]
+                found[c] = True
+        return folder, found
+
+    got = _processes.shared(open_store, "sweep")  # on process 0; None elsewhere
+    chunk_dir, stored = got if got is not None else (None, np.zeros(n_chunks, dtype=bool))
     if n_proc > 1:  # what process 0 found in the store, on every process
         stored = _processes.broadcast_bits(stored.astype(np.float64)) > 0
     todo = [c for c in range(n_chunks) if not stored[c]]
@@ -559,12 +566,16 @@ def sweep(
         blocks = _processes.gather_bits(block) if n_proc > 1 else block[None]
         for i, c in enumerate(part):
             unpack(blocks[i], c)
-            lo, hi = bounds(c)
-            if chunk_dir is not None:
+            computed += bounds(c)[1] - bounds(c)[0]
+
+        def write(part=part):
+            for c in part if chunk_dir is not None else ():
+                lo, hi = bounds(c)
                 write_npz(os.path.join(chunk_dir, f"{c:06d}.npz"), identity_sha256=np.array(ident_sha),
                           chunk_index=np.array(c), **{k: results[k][lo:hi] for k in names})
-            computed += hi - lo
-            done += hi - lo
+
+        _processes.shared(write, "sweep")  # a failed write (disk full) stops every process
+        done += sum(bounds(c)[1] - bounds(c)[0] for c in part)
         bar.update(done)
     bar.close()
     if n_proc > 1 and stored.any():  # the stored chunks, read by process 0, on every process

@@ -1,6 +1,7 @@
 """One sweep over several processes (jax.distributed on this machine's CPU, gloo collectives):
 equal bit for bit to the one-process sweep, resumable after a process is killed."""
 
+import json
 import os
 import signal
 import socket
@@ -42,10 +43,12 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(cmds, cwd, env=None):
-    logs = [open(os.path.join(cwd, f"log_{i}.txt"), "w") for i in range(len(cmds))]
-    procs = [subprocess.Popen(c, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, env=env) for c, f in zip(cmds, logs)]
-    return procs, logs
+def _launch(cmds, cwd):
+    """Start every command; process i's stdout goes to out_i.txt, its stderr to log_i.txt."""
+    logs = [(open(os.path.join(cwd, f"out_{i}.txt"), "w"), open(os.path.join(cwd, f"log_{i}.txt"), "w"))
+            for i in range(len(cmds))]
+    procs = [subprocess.Popen(c, cwd=cwd, stdout=o, stderr=e) for c, (o, e) in zip(cmds, logs)]
+    return procs, [f for pair in logs for f in pair]
 
 
 def _finish(procs, logs, timeout=240):
@@ -61,8 +64,8 @@ def _finish(procs, logs, timeout=240):
     return rcs
 
 
-def _log(cwd, i):
-    with open(os.path.join(cwd, f"log_{i}.txt")) as f:
+def _log(cwd, i, name="log"):
+    with open(os.path.join(cwd, f"{name}_{i}.txt")) as f:
         return f.read()
 
 
@@ -126,12 +129,22 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
     assert "a process of this multi-process sweep stopped" in _log(tmp_path, 0)
     assert not os.path.exists(os.path.join(out, "summary.json"))
 
-    port = _port()
-    procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                                "--process-id", str(i)) for i in range(2)], tmp_path)
-    assert _finish(procs, logs) == [0, 0], _log(tmp_path, 0)[-2000:]
-    assert f"{64 - 16 * len(kept)} computed now" in _log(tmp_path, 0)
-    assert "process 1 of 2 done" in _log(tmp_path, 1)
+    def two(*extra):
+        port = _port()
+        procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                                    "--process-id", str(i), *extra) for i in range(2)], tmp_path)
+        return _finish(procs, logs)
+
+    assert two("--json") == [0, 0], _log(tmp_path, 0)[-2000:]
+    lead, other = (json.loads(_log(tmp_path, i, "out")) for i in range(2))  # stdout is the JSON alone
+    assert lead["computed"] == other["computed"] == 64 - 16 * len(kept)
+    assert other["process"] == 1 and other["results_written_by"] == 0
+    # a refusal on process 0 alone (the results are finished) stops both, at once, with exit 2
+    t0 = time.time()
+    assert two() == [2, 2]
+    assert time.time() - t0 < 60
+    assert "already holds these results" in _log(tmp_path, 0)
+    assert "process 0 of this multi-process sweep stopped" in _log(tmp_path, 1)
 
     single = str(tmp_path / "one")
     done = subprocess.run(_cli(single, "--devices", "2"), capture_output=True, text=True, timeout=240)
@@ -162,9 +175,12 @@ def test_processes_that_disagree_are_refused(tmp_path):
     (["--cluster", "--num-processes", "2"], "--cluster takes"),
     (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id must be"),
     (["--devices", "0"], "--devices must be"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+    (["--print-config", "--coordinator", "127.0.0.1:1"], "together"),
 ])
-def test_cli_process_options_refused(tmp_path, extra, msg):
+def test_cli_process_options_refused(tmp_path, capsys, extra, msg):
     from cfc_jax._cli import main
 
     assert main(["sweep", *CLI_GRID, "--out", str(tmp_path / "o"), *extra]) == 2
+    assert msg in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "o")

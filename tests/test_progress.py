@@ -30,3 +30,16 @@ def test_plain_line_without_tqdm(capsys, monkeypatch):
     err = _run(capsys, True)
     assert "sweep 4/4 combinations" in err and "ETA" in err and err.endswith("\n")
     assert _run(capsys, None) == ""
+
+
+def test_loaded_work_does_not_count_in_the_rate(capsys):
+    # 10^6 combinations loaded from a store in no time are not a rate of 10^6 per second
+    pytest.importorskip("tqdm")
+    bar = Progress(2_000_000, True, "sweep", "combinations")
+    bar.update(1_000_000, skipped=True)
+    bar.update(1_000_010)
+    shown = str(bar._bar)  # what the terminal shows: "... [elapsed<left, RATE combinations/s]"
+    rate = shown.rsplit(", ", 1)[1].split("combinations/s")[0]
+    assert rate == "?" or float(rate) < 1e5, shown  # 10 computed since the load
+    bar.close()
+    capsys.readouterr()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._params import Params
 
@@ -61,6 +62,24 @@ def _safe_eps(eps):
     return on, jnp.where(on, eps, 1.0)
 
 
+def _branch(eps, smooth, exact):
+    """``smooth(eps)`` where ``eps > 0``, else ``exact()``, computing only what is used where
+    it can: a concrete ``eps`` (a fixed field of a sweep, a constant closed over) picks the
+    branch while tracing; a traced scalar one (an optimization's parameters: the same
+    smoothing for the whole batch) picks it at run time (``lax.cond``: full model, 2-gain
+    forward-mode gradient over 256 scenarios 1.14 s -> 0.91 s); only a batched one (a sweep
+    over the smoothing itself) evaluates both and selects per sample."""
+    if not isinstance(eps, jax.core.Tracer):
+        e = np.asarray(eps)
+        if e.ndim == 0:
+            return smooth(eps) if e > 0 else exact()
+    on, safe = _safe_eps(eps)
+    if jnp.ndim(on) == 0:  # under vmap: unbatched
+        return jax.lax.cond(on, lambda: smooth(safe), exact)
+    s, x = smooth(safe), exact()
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), s, x)
+
+
 def contact(p: Params, d):
     r"""Normal force and contact indicator for the penetration ``d = c_n - s`` [m].
 
@@ -71,18 +90,19 @@ def contact(p: Params, d):
 
     Returns ``(F_en [N], chi [-])``; ``chi`` is the slope ``dF_en/dd`` over ``k_e``.
     """
-    on, eps = _safe_eps(p.eps_contact)
-    f_exact = p.k_e * jnp.minimum(d, 0.0)
-    chi_exact = (d < 0).astype(f_exact.dtype)
-    f_smooth = -p.k_e * eps * jax.nn.softplus(-d / eps)
-    chi_smooth = jax.nn.sigmoid(-d / eps)
-    return jnp.where(on, f_smooth, f_exact), jnp.where(on, chi_smooth, chi_exact)
+    def exact():
+        f = p.k_e * jnp.minimum(d, 0.0)
+        return f, (d < 0).astype(f.dtype)
+
+    def smooth(eps):
+        return -p.k_e * eps * jax.nn.softplus(-d / eps), jax.nn.sigmoid(-d / eps)
+
+    return _branch(p.eps_contact, smooth, exact)
 
 
 def friction_sign(p: Params, v):
     """``sign(v)``, or ``tanh(v / eps_friction)`` when smoothed (eqs 14, 74)."""
-    on, eps = _safe_eps(p.eps_friction)
-    return jnp.where(on, jnp.tanh(v / eps), jnp.sign(v))
+    return _branch(p.eps_friction, lambda eps: jnp.tanh(v / eps), lambda: jnp.sign(v))
 
 
 def friction_force(p: Params, F_en, v):

@@ -116,3 +116,30 @@ def test_smoothing_tends_to_the_exact_model():
         errs.append(float(jnp.max(jnp.abs(r.F_en - exact.F_en))))
     assert errs[0] > errs[1] > errs[2]
     assert errs[2] < 1e-2 * abs(float(p.F_end))
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-4])
+def test_smoothing_branches_agree_whether_eps_is_concrete_traced_or_batched(eps):
+    # contact and friction pick their branch while tracing (concrete eps), at run time
+    # (traced scalar eps: lax.cond) or per sample (batched eps): the same values and
+    # derivatives either way, on both sides of the surface and of v = 0
+    from cfc_jax._environment import contact, friction_sign
+
+    p = cfc_jax.paper_params(eps_contact=eps, eps_friction=10 * eps)
+    d = jnp.array([-3e-4, -1e-5, 0.0, 2e-5, 1e-3])
+
+    def f(q, d):
+        F, chi = contact(q, d)
+        return F + 7.0 * chi + friction_sign(q, 1e3 * d)
+
+    concrete = f(p, d)
+    traced = jax.jit(f)(p, d)
+    batched = jax.vmap(lambda e, x: f(p.replace(eps_contact=e, eps_friction=10 * e), x))(jnp.full(5, eps), d)
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(concrete), rtol=1e-15, atol=0)
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(concrete), rtol=1e-15, atol=0)
+    g_c = jax.grad(lambda x: jnp.sum(f(p, x)))(d)
+    g_t = jax.jit(jax.grad(lambda q, x: jnp.sum(f(q, x)), argnums=1))(p, d)
+    np.testing.assert_allclose(np.asarray(g_t), np.asarray(g_c), rtol=1e-15, atol=0)
+    if eps > 0:  # the smooth pair: F' = k_e chi
+        F_prime = jax.vmap(jax.grad(lambda x: contact(p, x)[0]))(d)
+        np.testing.assert_allclose(np.asarray(F_prime), float(p.k_e) * np.asarray(contact(p, d)[1]), rtol=1e-12)

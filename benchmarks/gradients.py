@@ -24,6 +24,11 @@ def main(argv=None):
     ap.add_argument("--save-every", type=int, default=100, help="checkpoint interval (steps per saved sample)")
     ap.add_argument("--no-checkpoint-max", type=int, default=20000,
                     help="longest horizon also run without checkpointing (memory grows with the steps)")
+    ap.add_argument("--params-as-argument", action="store_true",
+                    help="pass the parameters as a jitted argument, as optimize_gains does (default: closed over, "
+                    "so XLA folds the fixed ones into constants)")
+    ap.add_argument("--eps-contact", type=float, default=1e-5)
+    ap.add_argument("--eps-friction", type=float, default=1e-3)
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
 
@@ -36,7 +41,7 @@ def main(argv=None):
 
     import cfc_jax
 
-    p = cfc_jax.paper_params(eps_contact=1e-5, eps_friction=1e-3)
+    p0 = cfc_jax.paper_params(eps_contact=args.eps_contact, eps_friction=args.eps_friction)
     dt = 1e-4 if args.model == "full" else 1e-3
     kk = jnp.linspace(5000.0, 30000.0, args.batch)
     rows = []
@@ -44,7 +49,7 @@ def main(argv=None):
         se = min(args.save_every, n)
 
         def make_cost(checkpoint):
-            def rollout_cost(log_kk, k_c):
+            def rollout_cost(log_kk, k_c, p=p0):
                 def one(lk):
                     r = cfc_jax.simulate(p.replace(k_k=jnp.exp(lk), k_c=k_c), args.model, t_final=n * dt, dt=dt,
                                          save_every=se, check_stability=False, checkpoint=checkpoint)
@@ -63,15 +68,17 @@ def main(argv=None):
         lowered = {}
         t_fwd = None
         for name, f in fns.items():
-            comp = lowered.get(name) or f.lower(x, 500.0).compile()
+            extra = (p0,) if args.params_as_argument else ()
+            comp = lowered.get(name) or f.lower(x, 500.0, *extra).compile()
             mem = comp.memory_analysis()
             temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
-            jax.block_until_ready(comp(x, 500.0))
+            jax.block_until_ready(comp(x, 500.0, *extra))
             t0 = time.perf_counter()
-            jax.block_until_ready(comp(x, 500.0))
+            jax.block_until_ready(comp(x, 500.0, *extra))
             run = time.perf_counter() - t0
             t_fwd = t_fwd or run
-            rows.append(dict(mode=name, model=args.model, batch=args.batch, steps=n, save_every=se, run_s=run,
+            rows.append(dict(mode=name, params="argument" if args.params_as_argument else "closed over",
+                             model=args.model, batch=args.batch, steps=n, save_every=se, run_s=run,
                              vs_forward=run / t_fwd, temp_MB=None if temp is None else temp / 2**20))
             print_table(rows[-1:], list(rows[-1]))
     # finite differences with the fastest peer (Numba): two extra rollouts per gain
@@ -96,7 +103,7 @@ def main(argv=None):
         pass
     append_results(args.results, rows, {"bench": "gradients", **machine()})
     print()
-    print_table(rows, ["mode", "model", "batch", "steps", "save_every", "run_s", "vs_forward", "temp_MB"])
+    print_table(rows, ["mode", "params", "model", "batch", "steps", "save_every", "run_s", "vs_forward", "temp_MB"])
 
 
 if __name__ == "__main__":

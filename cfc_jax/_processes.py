@@ -70,8 +70,10 @@ class ProcessLost(RuntimeError):
     """Another process of a multi-process sweep stopped (killed, crashed, preempted)."""
 
 
-def _gather(block: np.ndarray) -> np.ndarray:
-    """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index."""
+def _gather(block: np.ndarray, broadcast: bool = False) -> np.ndarray:
+    """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index; or,
+    with ``broadcast``, process 0's ``block`` (a sum with the others' zeros: exact for the
+    integers moved here, and one copy of the memory, not ``n_proc``)."""
     import os
     import sys
 
@@ -82,6 +84,9 @@ def _gather(block: np.ndarray) -> np.ndarray:
     saved = os.dup(1)
     try:
         os.dup2(2, 1)
+        if broadcast:
+            # (the sum may widen the integers under x64: the values are the source's)
+            return np.asarray(multihost_utils.broadcast_one_to_all(block)).astype(block.dtype)
         return np.asarray(multihost_utils.process_allgather(block, tiled=False))
     except Exception as e:  # gloo reports a lost peer as an XlaRuntimeError / ValueError
         raise ProcessLost(
@@ -103,7 +108,8 @@ def gather_bits(block: np.ndarray) -> np.ndarray:
 
 def broadcast_bits(block: np.ndarray) -> np.ndarray:
     """Process 0's float64 ``block`` on every process (same shape everywhere), bit for bit."""
-    return gather_bits(block)[0]
+    block = np.ascontiguousarray(block, dtype=np.float64)
+    return np.ascontiguousarray(_gather(block.view(np.uint32), broadcast=True)).view(np.float64)
 
 
 def agree(text: str, what: str) -> None:

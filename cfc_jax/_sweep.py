@@ -428,72 +428,87 @@ def sweep(
       metrics only where it holds); ``diverged`` and ``t_diverged``. Metrics of
       diverged runs are NaN.
     """
-    check_choice("model", model, _closed_loop.MODELS)
-    check_choice("integrator", integrator, INTEGRATORS)
-    if isinstance(n_save, bool) or not isinstance(n_save, (int, np.integer)) or n_save < 1:
-        raise ValueError(f"n_save must be a whole number >= 1, got {n_save!r}.")
-    dt = None if dt is None else seconds("dt", dt, " or None")
-    t_final = seconds("t_final", t_final)
-    axes = _grid_axes(params, grid)
-    fixed = _fixed(params, axes)
-    shape = tuple(len(v) for v in axes.values())
-    total = int(np.prod(shape))
-    sampled = _sampled.asks_for_board(model, control_period, sensor_period)
-    dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability, sampled=sampled)
-    if t_final / dt > MAX_STEPS or total * t_final / dt > MAX_SAMPLE_STEPS:
-        raise ValueError(
-            f"this sweep would take {t_final / dt:.3g} steps (dt={dt:.3g} s) x {total:,} combinations = "
-            f"{total * t_final / dt:.3g} sample-steps, more than the {MAX_SAMPLE_STEPS:.0e} allowed (about a day "
-            "on two cores); narrow the grid (a stiff corner forces a small dt), or give a larger dt."
-        )
-    n_steps = max(1, int(round(t_final / dt)))
-    save_every = max(1, n_steps // min(int(n_save), n_steps))
-    t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
-    noisy_grid = any(k in axes and np.any(axes[k] > 0) for k in ("sigma_F", "sigma_q"))
-    sampling = _sampled.plan(params.replace(sigma_F=1.0) if noisy_grid else params, model, dt, t_final,
-                             control_period, sensor_period, delay, key)
-    board = {} if sampling is None else dict(
-        sampling=sampling.static(), counts=(sampling.n_control, sampling.n_sensor),
-        key=None if not sampling.noisy else _key_spec(key))
-    devices = list(jax.local_devices()) if devices is None else list(devices)
-    n_dev = len(devices)
-    if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) < 1):
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
-    chunk = min(total, 8192) if chunk_size is None else int(chunk_size)
-    # The stored chunks are multiples of LANES combinations, whatever the device count;
-    # each compiled batch is padded further to LANES per device. XLA's CPU code then
-    # runs each sample through the same vector instructions whatever the chunk size (a
-    # scalar remainder loop rounds differently), so chunked, unchunked and resumed
-    # sweeps on any number of devices agree bit for bit.
-    chunk = LANES * math.ceil(chunk / LANES)
-    batch, tile = _tiling(chunk, n_dev)
-    n_chunks = math.ceil(total / chunk)
-    dtype = str(jnp.result_type(float))
-    itemsize = jnp.zeros((), float).dtype.itemsize
-    # the saved xi of the tiles in flight (one per device) and their temporaries; the results
-    check_memory(4.0 * n_dev * tile * (n_seg + 1) * itemsize + 24.0 * total * itemsize,
-                 f"{n_dev} tile(s) of {tile:,} runs x {n_seg + 1} saved samples", "give a smaller chunk_size or n_save")
-
-    code = code_version()
-    identity = dict(
-        format=FORMAT, model=model, integrator=integrator, t_final=t_final, dt=dt, n_seg=n_seg,
-        save_every=save_every, chunk_size=chunk, dtype=dtype, profile=params.profile,
-        board=None if sampling is None else dict(control_steps=sampling.n_control, sensor_steps=sampling.n_sensor,
-                                                 delay=sampling.delay, key=board["key"]),
-        grid={k: {"values": v.tolist(), "unit": UNITS[k]} for k, v in axes.items()},
-        fixed={k: {"value": v, "unit": UNITS[k]} for k, v in fixed.items()},
-        code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
-              "jaxlib": code["jaxlib"]},
-    )
-    ident_text = json.dumps(identity, sort_keys=True)
-    ident_sha = hashlib.sha256(ident_text.encode()).hexdigest()
     rank, n_proc = _processes.rank()
-    lead = rank == 0  # the process that reads and writes the store
+    # What a process refuses while planning (a value, the memory its machine has free), every
+    # process refuses: none is left waiting at the first exchange for one that has stopped.
+    try:
+        check_choice("model", model, _closed_loop.MODELS)
+        check_choice("integrator", integrator, INTEGRATORS)
+        if isinstance(n_save, bool) or not isinstance(n_save, (int, np.integer)) or n_save < 1:
+            raise ValueError(f"n_save must be a whole number >= 1, got {n_save!r}.")
+        dt = None if dt is None else seconds("dt", dt, " or None")
+        t_final = seconds("t_final", t_final)
+        axes = _grid_axes(params, grid)
+        fixed = _fixed(params, axes)
+        shape = tuple(len(v) for v in axes.values())
+        total = int(np.prod(shape))
+        sampled = _sampled.asks_for_board(model, control_period, sensor_period)
+        dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability, sampled=sampled)
+        if t_final / dt > MAX_STEPS or total * t_final / dt > MAX_SAMPLE_STEPS:
+            raise ValueError(
+                f"this sweep would take {t_final / dt:.3g} steps (dt={dt:.3g} s) x {total:,} combinations = "
+                f"{total * t_final / dt:.3g} sample-steps, more than the {MAX_SAMPLE_STEPS:.0e} allowed (about a day "
+                "on two cores); narrow the grid (a stiff corner forces a small dt), or give a larger dt."
+            )
+        n_steps = max(1, int(round(t_final / dt)))
+        save_every = max(1, n_steps // min(int(n_save), n_steps))
+        t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
+        noisy_grid = any(k in axes and np.any(axes[k] > 0) for k in ("sigma_F", "sigma_q"))
+        sampling = _sampled.plan(params.replace(sigma_F=1.0) if noisy_grid else params, model, dt, t_final,
+                                 control_period, sensor_period, delay, key)
+        board = {} if sampling is None else dict(
+            sampling=sampling.static(), counts=(sampling.n_control, sampling.n_sensor),
+            key=None if not sampling.noisy else _key_spec(key))
+        devices = list(jax.local_devices()) if devices is None else list(devices)
+        n_dev = len(devices)
+        if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) < 1):
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+        chunk = min(total, 8192) if chunk_size is None else int(chunk_size)
+        # The stored chunks are multiples of LANES combinations, whatever the device count;
+        # each compiled batch is padded further to LANES per device. XLA's CPU code then
+        # runs each sample through the same vector instructions whatever the chunk size (a
+        # scalar remainder loop rounds differently), so chunked, unchunked and resumed
+        # sweeps on any number of devices agree bit for bit.
+        chunk = LANES * math.ceil(chunk / LANES)
+        batch, tile = _tiling(chunk, n_dev)
+        n_chunks = math.ceil(total / chunk)
+        dtype = str(jnp.result_type(float))
+        itemsize = jnp.zeros((), float).dtype.itemsize
+        # the saved xi of the tiles in flight (one per device) and their temporaries; the results
+        check_memory(4.0 * n_dev * tile * (n_seg + 1) * itemsize + 24.0 * total * itemsize,
+                     f"{n_dev} tile(s) of {tile:,} runs x {n_seg + 1} saved samples", "give a smaller chunk_size or n_save")
+
+        code = code_version()
+        identity = dict(
+            format=FORMAT, model=model, integrator=integrator, t_final=t_final, dt=dt, n_seg=n_seg,
+            save_every=save_every, chunk_size=chunk, dtype=dtype, profile=params.profile,
+            board=None if sampling is None else dict(control_steps=sampling.n_control, sensor_steps=sampling.n_sensor,
+                                                     delay=sampling.delay, key=board["key"]),
+            grid={k: {"values": v.tolist(), "unit": UNITS[k]} for k, v in axes.items()},
+            fixed={k: {"value": v, "unit": UNITS[k]} for k, v in fixed.items()},
+            code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
+                  "jaxlib": code["jaxlib"]},
+        )
+        ident_text = json.dumps(identity, sort_keys=True)
+        ident_sha = hashlib.sha256(ident_text.encode()).hexdigest()
+        if n_proc > 1:
+            local = set(jax.local_devices())
+            if any(d not in local for d in devices):
+                raise ValueError("devices must be this process's own (jax.local_devices()) in a multi-process sweep.")
+    except Exception as e:
+        if n_proc == 1:
+            raise
+        failure = e
+    else:
+        failure = None
     if n_proc > 1:
-        local = set(jax.local_devices())
-        if any(d not in local for d in devices):
-            raise ValueError("devices must be this process's own (jax.local_devices()) in a multi-process sweep.")
+        def refuse():
+            if failure is not None:
+                raise failure
+
+        _processes.shared(refuse, "sweep", lead_only=False)
         _processes.agree(ident_text, "sweep")
+    lead = rank == 0  # the process that reads and writes the store
     # Process 0 alone touches the store; what it refuses, every process refuses (shared),
     # so none waits at a gather for one that has stopped.
     # (every process makes the same collective calls whatever its own ``out``)

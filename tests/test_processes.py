@@ -156,17 +156,22 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
             assert _same_bits(a[k], b[k]), k
 
 
-def test_processes_that_disagree_are_refused(tmp_path):
-    """Two processes given different grids stop with one line each, before any chunk."""
+@pytest.mark.parametrize("extra, said", [
+    (["--grid", "h=0,0.001"], ["the processes do not run the same sweep"] * 2),
+    (["--chunk-size", "0"], ["process 1 of this multi-process sweep stopped: ValueError: chunk_size must be >= 1",
+                             "chunk_size must be >= 1"]),
+])
+def test_processes_that_disagree_are_refused(tmp_path, extra, said):
+    """Process 1 given another grid, or a value that only it refuses while planning: both
+    processes stop with exit 2 and one line, before any chunk (not process 0 left waiting)."""
     port = _port()
     out = str(tmp_path / "o")
     cmds = [_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0"),
-            _cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1",
-                 "--grid", "h=0,0.001")]
+            _cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1", *extra)]
     procs, logs = _launch(cmds, tmp_path)
-    assert _finish(procs, logs) == [2, 2]
+    assert _finish(procs, logs) == [2, 2], [_log(tmp_path, i)[-1500:] for i in range(2)]
     for i in range(2):
-        assert "the processes do not run the same sweep" in _log(tmp_path, i)
+        assert said[i] in _log(tmp_path, i)
     assert not _chunks(os.path.join(out, "sweep", "chunks"))
 
 

@@ -98,18 +98,17 @@ def _gather(block: np.ndarray, broadcast: bool = False) -> np.ndarray:
         os.close(saved)
 
 
-def gather_bits(block: np.ndarray) -> np.ndarray:
-    """All processes' float64 ``block`` (same shape everywhere), stacked by process index,
-    moved as their bits (uint32 pairs), so nothing is rounded whatever JAX's dtype mode."""
+def gather_bits(block: np.ndarray, broadcast: bool = False) -> np.ndarray:
+    """All processes' float64 ``block`` (same shape everywhere), stacked by process index
+    (or, with ``broadcast``, process 0's), moved as their bits (uint32 pairs), so nothing is
+    rounded whatever JAX's dtype mode."""
     block = np.ascontiguousarray(block, dtype=np.float64)
-    out = _gather(block.view(np.uint32))
-    return np.ascontiguousarray(out).view(np.float64)
+    return np.ascontiguousarray(_gather(block.view(np.uint32), broadcast)).view(np.float64)
 
 
 def broadcast_bits(block: np.ndarray) -> np.ndarray:
     """Process 0's float64 ``block`` on every process (same shape everywhere), bit for bit."""
-    block = np.ascontiguousarray(block, dtype=np.float64)
-    return np.ascontiguousarray(_gather(block.view(np.uint32), broadcast=True)).view(np.float64)
+    return gather_bits(block, broadcast=True)
 
 
 def agree(text: str, what: str) -> None:

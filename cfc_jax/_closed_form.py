@@ -31,11 +31,17 @@ most once.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ._params import Params, xi_0
+
+# The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
+# was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
+# new shapes); under a caller's jit or vmap the inner jit is inlined.
 
 
 class SteadyState(NamedTuple):
@@ -74,6 +80,7 @@ def _regimes(p: Params, h, F_bias=0.0):
     return contact, free
 
 
+@jax.jit
 def contact_margin(p: Params, h=None, F_bias=0.0):
     """``N = xi_0 (k_FP k_e + k_k) - k_k h + k_FP F_end (1 - k_e / k_e_hat) + F_bias`` [N]: contact
     persists in the defect iff ``N <= 0`` (``xi_0 = F_end / k_e_hat``; the last two terms are
@@ -82,6 +89,7 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
     return xi_0(p) * (p.k_FP * p.k_e + p.k_k) - p.k_k * h + p.k_FP * p.F_end * _mismatch(p) + F_bias
 
 
+@functools.partial(jax.jit, static_argnames="iterations")
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
     desired position) and height ``c_n`` [m].
@@ -112,6 +120,7 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     return g_n - a12 / a11 * g_tau
 
 
+@jax.jit
 def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``,
     with the controller's stiffness estimate ``k_e_hat`` (``k_e_error``) and a constant
@@ -183,6 +192,7 @@ def _response(p: Params, h, xi_init):
     return start_in, r0, r1, xi_b, t_sw, crosses
 
 
+@jax.jit
 def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     r"""Time response of the reduced normal loop, cases 1-3 of section 4.
 
@@ -220,6 +230,7 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     )
 
 
+@jax.jit
 def edge_jump(p: Params, h=None):
     r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
     state (``xi = 0``, pressing).
@@ -240,6 +251,7 @@ def edge_jump(p: Params, h=None):
     return xi_flat + alpha * ds
 
 
+@jax.jit
 def peak_rate(p: Params, h=None, xi_init=None):
     """Largest ``|xi'|`` [m/s] after a sharp defect edge of depth ``h``, starting from
     ``xi_init`` (default ``edge_jump(p, h)``). The rate decays within each regime, so the

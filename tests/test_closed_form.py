@@ -65,14 +65,18 @@ CASES = {
 }
 
 
+T_CASES = 1.75  # [s]
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_reduced_model_matches_closed_form(name):
     overrides, contact = CASES[name]
     p = cfc_jax.case_study_params(profile="uniform", **overrides)
     ss = cfc_jax.steady_state(p)
     assert bool(ss.in_contact) == contact
-    t_final = 12 * float(ss.tau) + 0.5
-    r = cfc_jax.simulate(p, "reduced", t_final=t_final, dt=2e-4)
+    # one horizon for every case (one compiled program): at least 12 time constants + 0.5 s
+    assert 12 * float(ss.tau) + 0.5 <= T_CASES
+    r = cfc_jax.simulate(p, "reduced", t_final=T_CASES, dt=2e-4)
     assert not bool(r.diverged)
     # steady values to 0.5 %
     # (relative to xi_ss, or to the deformation xi_0 where xi_ss = 0 on a flat surface)

@@ -101,52 +101,41 @@ def test_vmapped_equals_single_runs(ds, profile):
 
 
 LONG = r"""
-import resource, sys, jax
+import resource, jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np, cfc_jax
-n = int(sys.argv[1])
 p = cfc_jax.case_study_params(profile="sine", h=-0.004, x_defect=0.25, L_defect=0.02)
-r = cfc_jax.simulate(p, t_final=n * 1e-3, dt=1e-3, save_every=n // 1000)
-assert r.xi.shape == (1001,), r.xi.shape
-assert np.isfinite(np.asarray(r.xi)).all() and not bool(r.diverged)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+for n in (10_000, 1_000_000):
+    r = cfc_jax.simulate(p, t_final=n * 1e-3, dt=1e-3, save_every=n // 1000)
+    assert r.xi.shape == (1001,), r.xi.shape
+    assert np.isfinite(np.asarray(r.xi)).all() and not bool(r.diverged)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, flush=True)
 """
 
 
 @pytest.mark.slow
 def test_long_run_is_finite_with_flat_memory():
-    # 10^6 steps of the reduced model against 10^4: same saved size, same peak memory
-    rss = []
-    for n in (10_000, 1_000_000):
-        proc = subprocess.run([sys.executable, "-c", LONG, str(n)], capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr
-        rss.append(int(proc.stdout.strip().splitlines()[-1]))
+    # 10^6 steps of the reduced model after 10^4, in one process: same saved size, and the
+    # peak memory (ru_maxrss, kB) grows by less than 50 MB for 100x the steps
+    proc = subprocess.run([sys.executable, "-c", LONG], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    rss = [int(v) for v in proc.stdout.split()[-2:]]
     assert rss[1] < rss[0] + 50 * 1024  # kB: less than 50 MB more for 100x the steps
-
-
-F32 = r"""
-import json, jax, cfc_jax
-p = cfc_jax.paper_params()
-out = {}
-for m in ("reduced", "full"):
-    r = cfc_jax.simulate(p, m, save_every=100)
-    assert r.xi.dtype == jax.numpy.float32
-    out[m] = [float(r.xi[-1]), float(r.F_err[-1]), bool(r.diverged)]
-print(json.dumps(out))
-"""
 
 
 @pytest.mark.slow
 def test_float32_agrees_with_float64():
-    # the README's claim: float32 holds the steady forces to ~1e-4 and xi to ~0.3 % (full model)
-    import json
-
-    proc = subprocess.run([sys.executable, "-c", F32], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    f32 = json.loads(proc.stdout.strip().splitlines()[-1])
+    # the README's claim: float32 holds the steady forces to ~1e-4 and xi to ~0.3 % (full model).
+    # jax.enable_x64(False) runs the float32 library in this process as a float32 session
+    # runs it (parameters built inside the context are float32 throughout).
     for m in ("reduced", "full"):
+        with jax.enable_x64(False):
+            r32 = cfc_jax.simulate(cfc_jax.paper_params(), m, save_every=100)
+            assert r32.xi.dtype == jnp.float32 and r32.t.dtype == jnp.float32
+            xi32, F_err32, div32 = float(r32.xi[-1]), float(r32.F_err[-1]), bool(r32.diverged)
         r = cfc_jax.simulate(cfc_jax.paper_params(), m, save_every=100)
+        assert r.xi.dtype == jnp.float64
         xi, F_err = float(r.xi[-1]), float(r.F_err[-1])
-        assert not f32[m][2]
-        assert abs(f32[m][0] - xi) < 5e-3 * abs(xi)
-        assert abs(f32[m][1] - F_err) < 5e-4 * abs(F_err)
+        assert not div32
+        assert abs(xi32 - xi) < 5e-3 * abs(xi)
+        assert abs(F_err32 - F_err) < 5e-4 * abs(F_err)

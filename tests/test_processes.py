@@ -109,10 +109,10 @@ def _chunks(path):
     return sorted(f for f in os.listdir(path) if f.endswith(".npz")) if os.path.isdir(path) else []
 
 
-def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
+def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
     """``cfc-jax sweep`` on two processes: process 1 is killed mid-sweep, process 0 stops
     with one line naming the cause, a two-process rerun computes only the missing chunks,
-    and the result equals a one-process CLI sweep (on two host devices) bit for bit."""
+    and the result equals a one-process, one-device CLI sweep (run in this process) bit for bit."""
     out = str(tmp_path / "two")
     chunks = os.path.join(out, "sweep", "chunks")
     port = _port()
@@ -147,8 +147,9 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path):
     assert "process 0 of this multi-process sweep stopped" in _log(tmp_path, 1)
 
     single = str(tmp_path / "one")
-    done = subprocess.run(_cli(single, "--devices", "2"), capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr[-2000:]
+    from cfc_jax._cli import main
+
+    assert main(_cli(single)[3:]) == 0, capsys.readouterr().err[-2000:]
     a = np.load(os.path.join(out, "sweep", "result.npz"))
     b = np.load(os.path.join(single, "sweep", "result.npz"))
     for k in a.files:

@@ -30,3 +30,10 @@ def paper():
     import cfc_jax
 
     return cfc_jax.paper_params()
+
+
+def pytest_collection_modifyitems(config, items):
+    # The longest tests (marked slow) first: with -n 2 the short ones then fill both workers
+    # to the end instead of one worker finishing a long test alone (stable: the same order
+    # on every worker, as xdist requires).
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

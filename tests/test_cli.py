@@ -5,7 +5,10 @@ import os
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_main_job_runs_and_writes_outputs(tmp_path):
     out = tmp_path / "res"
     proc = subprocess.run(

@@ -40,6 +40,7 @@ def test_gradient_through_a_diverged_run_is_finite_for_signals_that_read_the_gai
     np.testing.assert_allclose(g[1], jax.grad(cost)(thetas[1]), rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_optimize_gains_with_a_diverging_scenario_and_a_control_effort_cost():
     # the case (L-BFGS, w_u > 0, one scenario beyond the stability bound), on the
     # reduced model: k_FP = 1e4 puts the in-contact mode at -3.2e4 1/s, beyond dt = 1e-3 s.
@@ -313,6 +314,7 @@ def test_a_chunk_in_the_wrong_place_is_refused(tmp_path):
         cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path))
 
 
+@pytest.mark.slow
 def test_checkpoint_of_other_bounds_or_cost_code_is_refused(tmp_path):
     p = cfc_jax.case_study_params(profile="uniform", h=-0.004)
     kw = dict(gains=("k_k",), t_final=0.5, dt=1e-3, progress=False, checkpoint=str(tmp_path / "ck.npz"))

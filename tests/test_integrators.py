@@ -24,6 +24,7 @@ def _final_state(p, model, dt, integrator, t_final):
         ("full", "rk4", 4, [4e-4, 2e-4, 1e-4]),
     ],
 )
+@pytest.mark.slow
 def test_convergence_order(model, integrator, order, dts):
     p = _smooth_case()
     t_final = 0.4

@@ -101,6 +101,7 @@ def _scans(jaxpr):
             yield from _scans(sub)
 
 
+@pytest.mark.slow
 def test_forward_mode_line_search_stays_in_forward_mode():
     # optax's zoom line search takes jax.value_and_grad of its value_fn: in forward mode the
     # value_fn handed to it must give the same gradient without any reverse (transposed) scan

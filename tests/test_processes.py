@@ -80,6 +80,7 @@ def one_process():
     return cfc_jax.sweep(cfc_jax.paper_params(), grid, t_final=T_FINAL, chunk_size=16, progress=False)
 
 
+@pytest.mark.slow
 def test_three_processes_equal_one_process_on_every_process(tmp_path, one_process):
     script = tmp_path / "worker.py"
     script.write_text(f"GRID = {GRID!r}\nT_FINAL = {T_FINAL!r}\n" + WORKER)
@@ -109,6 +110,7 @@ def _chunks(path):
     return sorted(f for f in os.listdir(path) if f.endswith(".npz")) if os.path.isdir(path) else []
 
 
+@pytest.mark.slow
 def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
     """``cfc-jax sweep`` on two processes: process 1 is killed mid-sweep, process 0 stops
     with one line naming the cause, a two-process rerun computes only the missing chunks,

@@ -80,6 +80,7 @@ def _monte_carlo(sigma_F, keys):
                                                   key=k, **BOARD))(jnp.asarray(sigma_F), keys)
 
 
+@pytest.mark.slow
 def test_noise_is_repeatable_per_key_and_vmaps_into_a_monte_carlo_batch():
     keys = jax.random.split(jax.random.key(7), 8)
     batch = _monte_carlo(np.full(8, 0.05), keys)

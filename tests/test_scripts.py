@@ -95,6 +95,7 @@ def test_optimize_gains_tiny(tmp_path):
     assert all(os.path.getsize(f) > 5000 for f in s["figures"])
 
 
+@pytest.mark.slow
 def test_controller_board_tiny(tmp_path):
     out = _main("controller_board.py", "--out", str(tmp_path), "--t-final", "0.8", "--rates", "10000", "1000",
                "--w-fs", "500", "2000", "--noises", "0", "--n-fine", "4", "--n-coarse", "2", "--t-mismatch", "0.2",

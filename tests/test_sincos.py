@@ -112,6 +112,7 @@ def _states(p, n, libm):
     return jax.lax.scan(body, _closed_loop.initial_state(p, "full"), jnp.arange(n, dtype=float))[1]
 
 
+@pytest.mark.slow
 def test_full_model_rollout_equals_the_libm_one_to_round_off(paper):
     # the paper's case moved earlier: over the defect edge and into the cavity within 2 s
     p = paper.replace(t_c1=0.5, x_defect=0.235)

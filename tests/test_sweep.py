@@ -153,6 +153,7 @@ def test_two_host_devices_give_the_same_result(tmp_path):
             np.testing.assert_array_equal(two[k], one.metrics[k])
 
 
+@pytest.mark.slow
 def test_grid_over_the_tangential_loop_equals_separate_sweeps():
     # Sweeping k_V batches the tangential loop, so the defect and window masks of the sweep's
     # metrics become per combination (their conditionals turn into selects): the same

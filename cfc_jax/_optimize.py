@@ -254,12 +254,9 @@ def _forward_value(loss, x, *args):
 
 
 def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=()):
-    """``(loss, step)``, compiled once per structure ``key`` and reused by later calls: an
+    """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
     optimization rerun with other parameter values, scenario values or tracking weights
-    (or resumed from its checkpoint) compiles nothing. ``step`` is the only compiled
-    program: it also probes the start and evaluates the final point (its update discarded),
-    since a second program of the forward runs alone would cost a compile of its own
-    (about 1 s for the reduced model, 2-4 s for the full one)."""
+    (or resumed from its checkpoint) compiles nothing."""
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
@@ -287,9 +284,13 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         x_new = jnp.clip(optax.apply_updates(x, updates), lo, hi)
         return x_new, state, g, aux
 
+    @jax.jit
+    def probe(x, exclude, params, scen, cost):
+        return loss(x, exclude, params, scen, cost)[1][2]
+
     if len(_PROGRAMS) >= 8:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
-    _PROGRAMS[key] = (loss, step)
+    _PROGRAMS[key] = (loss, probe, step)
     return _PROGRAMS[key]
 
 
@@ -564,7 +565,7 @@ def optimize_gains(
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
            tuple(scen_j), n_scen, str(jnp.result_type(float)), board)
     try:
-        loss, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
+        loss, probe, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
                                       cost, board)
     except TypeError as e:  # the compiled programs are cached by structure: the key must hash
         raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
@@ -581,8 +582,8 @@ def optimize_gains(
     state = opt.init(x)
     exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
     # Before any optimizer work: the scenarios that diverge at the start are set aside
-    # for good (read from the compiled step; its update is discarded).
-    div0 = np.asarray(step(x, state, exclude, *args, lo_j, hi_j)[3][2])
+    # for good (forward runs only, one compiled program).
+    div0 = np.asarray(probe(x, exclude, *args))
     if div0.all() or (exclude | div0).all():
         raise ValueError(
             f"every scenario diverges (or is beyond the stability bound) at the start gains "

@@ -34,10 +34,10 @@ def test_gradient_through_a_diverged_run_is_finite_for_signals_that_read_the_gai
     # a batch with a diverging member (k_c = 10) and a healthy one (k_c = 1e4): every
     # gradient finite, and the healthy one's what it is alone
     thetas = jnp.array([[1e6, 10.0], [1e6, 1e4]])
-    g = jax.vmap(jax.grad(cost))(thetas)
+    g = jax.jit(jax.vmap(jax.grad(cost)))(thetas)
     assert np.all(np.isfinite(np.asarray(g)))
     assert not bool(cfc_jax.simulate(p.replace(k_c=1e4), t_final=0.5, dt=1e-3).diverged)
-    np.testing.assert_allclose(g[1], jax.grad(cost)(thetas[1]), rtol=1e-10)
+    np.testing.assert_allclose(g[1], jax.jit(jax.grad(cost))(thetas[1]), rtol=1e-10)
 
 
 @pytest.mark.slow

@@ -46,8 +46,11 @@ def _fd_check(model, p, t_final, dt, save_every=5):
         q = p.replace(k_k=theta[0], k_c=theta[1])
         return _cost(cfc_jax.simulate(q, model, t_final=t_final, dt=dt, save_every=save_every))
 
+    # jit-compiled, the gradient is one program; taken eagerly, its forward and backward
+    # passes and each operation of the cost compile apart (full model: 10.6 -> 6.9 s)
     theta = jnp.array([float(p.k_k), float(p.k_c)])
-    g = jax.grad(loss)(theta)
+    g = jax.jit(jax.grad(loss))(theta)
+    loss = jax.jit(loss)
     fd = []
     for i in range(2):
         e = jnp.zeros(2).at[i].set(theta[i] * 1e-5)
@@ -82,7 +85,7 @@ def test_grad_finite_with_exact_model_across_contact_loss(model):
         q = p.replace(k_k=theta[0], k_c=theta[1])
         return _cost(cfc_jax.simulate(q, model, t_final=0.6, dt=cfc_jax.DEFAULT_DT[model], save_every=10))
 
-    g = jax.grad(loss)(jnp.array([500.0, 100.0]))
+    g = jax.jit(jax.grad(loss))(jnp.array([500.0, 100.0]))
     assert np.all(np.isfinite(g)) and np.any(g != 0)
 
 
@@ -98,7 +101,8 @@ def test_profiles_differentiable_in_their_parameters(profile):
         return _cost(cfc_jax.simulate(q, t_final=0.8, dt=1e-3, save_every=4))
 
     theta = jnp.array([-0.004, 0.235, 2e-3])
-    g = jax.grad(loss)(theta)
+    g = jax.jit(jax.grad(loss))(theta)
+    loss = jax.jit(loss)
     for i in range(3):
         e = jnp.zeros(3).at[i].set(abs(theta[i]) * 1e-5)
         fd = (loss(theta + e) - loss(theta - e)) / (2 * e[i])

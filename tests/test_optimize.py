@@ -114,7 +114,7 @@ def test_forward_mode_line_search_stays_in_forward_mode():
     x = jnp.log(jnp.array([float(p.k_k), float(p.k_c)]))
     fwd = jax.value_and_grad(lambda y: _forward_value(loss, y, *args))
     rev = jax.value_and_grad(lambda y: loss(y, *args)[0])
-    (v1, g1), (v2, g2) = fwd(x), rev(x)
+    (v1, g1), (v2, g2) = jax.jit(fwd)(x), jax.jit(rev)(x)  # one program each
     assert float(v1) == pytest.approx(float(v2), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-8)
     rev_scans = [e for e in _scans(jax.make_jaxpr(rev)(x).jaxpr) if e.params["reverse"]]

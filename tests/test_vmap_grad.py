@@ -67,8 +67,8 @@ def test_grad_matches_finite_differences_reduced():
 
 @pytest.mark.slow
 def test_grad_matches_finite_differences_full():
-    # the horizon, profile and save interval of the contact-loss test below, so that both
-    # differentiate one compiled program: a 3 mm step crossed at t ~ 0.3 s, contact kept
+    # a 3 mm step crossed at t ~ 0.3 s, contact kept (the horizon and save interval of the
+    # contact-loss test below)
     p = cfc_jax.paper_params(h=-0.003, x_defect=0.235, t_c1=0.0, t_c2=5.0, k_k=3000.0, k_c=300.0, eps_contact=1e-5,
                              eps_friction=1e-3)
     _fd_check("full", p, 0.6, 1e-4, save_every=10)

@@ -1,9 +1,20 @@
 import os
 import tempfile
 
-import jax
-import pytest
-from hypothesis import settings
+# The tests compile XLA:CPU programs with the loop emitters instead of the newer fusion
+# emitters (set before JAX starts; subprocesses inherit it). Most of the suite's time is
+# XLA compilation, and this takes 40-50 % off each compile (full-model rollout 1.3 -> 0.9 s,
+# its gradient 3.8 -> 2.3 s, the board 2.3 -> 1.2 s; jax 0.10.2). What users run (the default
+# emitters) computes the same to round-off: tests/test_properties.py::
+# test_the_tests_compiler_computes_what_users_get compares the two in a subprocess.
+# CFC_JAX_TEST_DEFAULT_XLA=1 runs the suite with the default emitters.
+TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("CFC_JAX_TEST_DEFAULT_XLA") != "1" and TEST_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAG).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 # float64 and strict dtype promotion for the tests only; the library never sets them.
 jax.config.update("jax_enable_x64", True)

@@ -1,5 +1,6 @@
 """Property-based tests over random valid parameter sets and surface profiles (hypothesis)."""
 
+import os
 import subprocess
 import sys
 
@@ -139,3 +140,66 @@ def test_float32_agrees_with_float64():
         assert not div32
         assert abs(xi32 - xi) < 5e-3 * abs(xi)
         assert abs(F_err32 - F_err) < 5e-4 * abs(F_err)
+
+
+# The programs the suite compiles with loop emitters (tests/conftest.py), as a user's process
+# compiles them (the default emitters): a contact lost and regained, the full model, the board,
+# a gradient and a sweep's metrics.
+COMPILER_CASES = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np, cfc_jax
+
+def cases():
+    out = {}
+    p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
+    r = cfc_jax.simulate(p, t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
+    out.update(red_xi=r.xi, red_F_en=r.F_en, red_U_F=r.U_F, red_contact=r.in_contact)
+    q = cfc_jax.paper_params()
+    r = cfc_jax.simulate(q, model="full", t_final=0.3, save_every=10)
+    out.update(full_q=r.q, full_F_en=r.F_en, full_u=r.u, full_xi_dot=r.xi_dot)
+    r = cfc_jax.simulate(q, model="full", t_final=0.3, save_every=10, control_period=1e-3, sensor_period=1e-4)
+    out.update(board_F_en=r.F_en, board_u=r.u)
+    cost = lambda k: jnp.mean(cfc_jax.simulate(p.replace(k_k=k[0], k_c=k[1]), t_final=0.8, dt=5e-4,
+                                               check_stability=False).F_err ** 2)
+    out.update(grad=jax.jit(jax.grad(cost))(jnp.array([p.k_k, p.k_c])))
+    s = cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1e5, 1e6], k_c=[300.0, 1000.0]), t_final=1.0,
+                      progress=False)
+    out.update({"sweep_" + k: v for k, v in s.metrics.items()})
+    return {k: np.asarray(v) for k, v in out.items()}
+
+if __name__ == "__main__":
+    np.savez(sys.argv[1], **cases())
+"""
+
+
+@pytest.mark.slow
+def test_the_tests_compiler_computes_what_users_get(tmp_path):
+    # tests/conftest.py compiles the suite's programs with XLA's loop emitters (half the
+    # compile time); a user's process uses the default fusion emitters. What every other test
+    # concludes holds for what users run only if the two compute the same to round-off.
+    script = tmp_path / "cases.py"
+    script.write_text(COMPILER_CASES)
+    env = dict(os.environ, XLA_FLAGS=" ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                                              if "fusion_emitters" not in f))
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "user.npz")], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]  # this process: the tests' setting
+    ns = {}
+    exec(compile(COMPILER_CASES, str(script), "exec"), ns)
+    ours = ns["cases"]()
+    with np.load(tmp_path / "user.npz") as user:
+        assert set(user.files) == set(ours)
+        for k in ours:
+            a, b = ours[k], user[k]
+            if a.dtype == bool:
+                np.testing.assert_array_equal(a, b, err_msg=k)
+                continue
+            assert np.array_equal(np.isnan(a), np.isnan(b)), k
+            scale = np.nanmax(np.abs(b)) if np.isfinite(b).any() else 0.0
+            # 1e-11 of the signal's range, and 1e-13 (SI units) for signals that are round-off
+            # around zero (U_F at rest is a difference of terms of order newtons)
+            np.testing.assert_allclose(np.nan_to_num(a), np.nan_to_num(b), rtol=0, atol=1e-11 * scale + 1e-13,
+                                       err_msg=k)
+        assert user["red_contact"].any() and not user["red_contact"].all()  # contact lost and regained

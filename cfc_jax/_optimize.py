@@ -253,6 +253,13 @@ def _forward_value(loss, x, *args):
     return f(x)
 
 
+def _strongly_typed(state):
+    """``state`` with its weakly typed leaves made strong. optax's init states hold weakly
+    typed scalars that its updates return strongly typed: a jitted step would compile twice,
+    once for the first step and once for the rest."""
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=jnp.result_type(v)), state)
+
+
 def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=()):
     """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
     optimization rerun with other parameter values, scenario values or tracking weights
@@ -560,7 +567,10 @@ def optimize_gains(
         optimizer = _DEFAULT_OPT  # one object, so that its compiled programs are reused
     opt = optimizer
     scen_j = {k: jnp.asarray(v) for k, v in scenarios.items()}
-    cost_arg = cost if isinstance(cost, TrackingCost) else None
+    # the weights as arrays of the float type: 1 and 1.0 (weak int, weak float) would be
+    # two programs
+    cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
+                if isinstance(cost, TrackingCost) else None)
     cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
            tuple(scen_j), n_scen, str(jnp.result_type(float)), board)
@@ -579,7 +589,7 @@ def optimize_gains(
     lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
 
     x = jnp.clip(jnp.log(jnp.asarray(g0)), lo_j, hi_j)
-    state = opt.init(x)
+    state = _strongly_typed(opt.init(x))
     exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
     # Before any optimizer work: the scenarios that diverge at the start are set aside
     # for good (forward runs only, one compiled program).
@@ -738,7 +748,7 @@ def pareto_front(
 
     batched = jax.jit(jax.vmap(step))
     x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
-    state = jax.vmap(opt.init)(x)
+    state = _strongly_typed(jax.vmap(opt.init)(x))
     t0 = time.perf_counter()
     hist = []
     for _ in range(int(steps)):

@@ -26,6 +26,20 @@ def test_optimize_gains_recovers_closed_form_optimum(k_e, h, w_F, w_xi):
     assert not res.diverged.any()
 
 
+def test_an_optimization_compiles_its_step_once():
+    # optax's init state is weakly typed, and weights may be given as ints: either would
+    # compile the step again (for the second step, for the other call)
+    from cfc_jax import _optimize
+
+    p = _steady_case(500.0, -0.005)
+    kw = dict(gains=("k_k",), t_final=2.5, dt=1e-3, steps=2, progress=False)  # the program of the test above
+    a = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2, 8000000, t_start=1.5), **kw)
+    b = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2.0, 8e6, t_start=1.5), **kw)
+    assert a.info["steps_done"] == 2 and a.loss == b.loss
+    steps = [step for _, _, step in _optimize._PROGRAMS.values()]
+    assert steps and all(s._cache_size() == 1 for s in steps), [s._cache_size() for s in steps]
+
+
 @pytest.mark.slow
 def test_pareto_front_recovers_closed_form_optima():
     k_e, h = 1000.0, -0.005

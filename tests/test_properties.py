@@ -142,64 +142,56 @@ def test_float32_agrees_with_float64():
         assert abs(F_err32 - F_err) < 5e-4 * abs(F_err)
 
 
-# The programs the suite compiles with loop emitters (tests/conftest.py), as a user's process
-# compiles them (the default emitters): a contact lost and regained, the full model, the board,
-# a gradient and a sweep's metrics.
-COMPILER_CASES = """
-import sys, jax
-jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp, numpy as np, cfc_jax
 
-def cases():
-    out = {}
+def _compiler_cases():
+    """``{name: (function, args)}``: programs the suite compiles with loop emitters
+    (tests/conftest.py): a contact lost and regained, the full model, the board, a gradient
+    and a sweep's metrics."""
+    from cfc_jax._sweep import rollout_metrics
+
     p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
-    r = cfc_jax.simulate(p, t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
-    out.update(red_xi=r.xi, red_F_en=r.F_en, red_U_F=r.U_F, red_contact=r.in_contact)
     q = cfc_jax.paper_params()
-    r = cfc_jax.simulate(q, model="full", t_final=0.3, save_every=10)
-    out.update(full_q=r.q, full_F_en=r.F_en, full_u=r.u, full_xi_dot=r.xi_dot)
-    r = cfc_jax.simulate(q, model="full", t_final=0.3, save_every=10, control_period=1e-3, sensor_period=1e-4)
-    out.update(board_F_en=r.F_en, board_u=r.u)
-    cost = lambda k: jnp.mean(cfc_jax.simulate(p.replace(k_k=k[0], k_c=k[1]), t_final=0.8, dt=5e-4,
-                                               check_stability=False).F_err ** 2)
-    out.update(grad=jax.jit(jax.grad(cost))(jnp.array([p.k_k, p.k_c])))
-    s = cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1e5, 1e6], k_c=[300.0, 1000.0]), t_final=1.0,
-                      progress=False)
-    out.update({"sweep_" + k: v for k, v in s.metrics.items()})
-    return {k: np.asarray(v) for k, v in out.items()}
+    red = dict(t_final=0.8, dt=5e-4, check_stability=False)
 
-if __name__ == "__main__":
-    np.savez(sys.argv[1], **cases())
-"""
+    def cost(k):
+        return jnp.mean(cfc_jax.simulate(p.replace(k_k=k[0], k_c=k[1]), **red).F_err ** 2)
+
+    def metrics(k_k, k_c):
+        return jax.vmap(lambda a, b: rollout_metrics(q.replace(k_k=a, k_c=b), model="reduced", integrator="rk4",
+                                                     dt=1e-3, n_seg=100, save_every=10))(k_k, k_c)
+
+    return dict(
+        reduced=(lambda v: cfc_jax.simulate(v, save_every=4, **red), (p,)),
+        full=(lambda v: cfc_jax.simulate(v, model="full", t_final=0.3, save_every=10), (q,)),
+        board=(lambda v: cfc_jax.simulate(v, model="full", t_final=0.3, save_every=10, control_period=1e-3,
+                                          sensor_period=1e-4), (q,)),
+        grad=(jax.grad(cost), (jnp.array([p.k_k, p.k_c]),)),
+        sweep=(metrics, (jnp.array([1e5, 1e6, 1e5, 1e6]), jnp.array([300.0, 300.0, 1000.0, 1000.0]))),
+    )
 
 
 @pytest.mark.slow
-def test_the_tests_compiler_computes_what_users_get(tmp_path):
+def test_the_tests_compiler_computes_what_users_get():
     # tests/conftest.py compiles the suite's programs with XLA's loop emitters (half the
     # compile time); a user's process uses the default fusion emitters. What every other test
-    # concludes holds for what users run only if the two compute the same to round-off.
-    script = tmp_path / "cases.py"
-    script.write_text(COMPILER_CASES)
-    env = dict(os.environ, XLA_FLAGS=" ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                                              if "fusion_emitters" not in f))
-    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "user.npz")], capture_output=True, text=True,
-                          timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr
-    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]  # this process: the tests' setting
-    ns = {}
-    exec(compile(COMPILER_CASES, str(script), "exec"), ns)
-    ours = ns["cases"]()
-    with np.load(tmp_path / "user.npz") as user:
-        assert set(user.files) == set(ours)
-        for k in ours:
-            a, b = ours[k], user[k]
+    # concludes holds for what users run only if the two compute the same to round-off: each
+    # program, lowered once, compiled both ways.
+    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]  # the tests' setting
+    for name, (f, args) in _compiler_cases().items():
+        lowered = jax.jit(f).lower(*args)
+        ours = lowered.compile()(*args)
+        users = lowered.compile({"xla_cpu_use_fusion_emitters": True})(*args)
+        if name == "reduced":
+            assert users.in_contact.any() and not users.in_contact.all()  # contact lost and regained
+        leaves = zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(users), strict=True)
+        for i, (a, b) in enumerate((np.asarray(a), np.asarray(b)) for a, b in leaves):
+            what = f"{name}, output {i}"
             if a.dtype == bool:
-                np.testing.assert_array_equal(a, b, err_msg=k)
+                np.testing.assert_array_equal(a, b, err_msg=what)
                 continue
-            assert np.array_equal(np.isnan(a), np.isnan(b)), k
-            scale = np.nanmax(np.abs(b)) if np.isfinite(b).any() else 0.0
-            # 1e-11 of the signal's range, and 1e-13 (SI units) for signals that are round-off
+            finite = np.isfinite(b)
+            np.testing.assert_array_equal(a[~finite], b[~finite], err_msg=what)  # NaN, inf where they were
+            scale = np.abs(b[finite]).max(initial=0.0)
+            # 1e-11 of the output's range, and 1e-13 (SI units) for signals that are round-off
             # around zero (U_F at rest is a difference of terms of order newtons)
-            np.testing.assert_allclose(np.nan_to_num(a), np.nan_to_num(b), rtol=0, atol=1e-11 * scale + 1e-13,
-                                       err_msg=k)
-        assert user["red_contact"].any() and not user["red_contact"].all()  # contact lost and regained
+            np.testing.assert_allclose(a[finite], b[finite], rtol=0, atol=1e-11 * scale + 1e-13, err_msg=what)

@@ -37,7 +37,8 @@ def test_an_optimization_compiles_its_step_once():
     b = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2.0, 8e6, t_start=1.5), **kw)
     assert a.info["steps_done"] == 2 and a.loss == b.loss
     steps = [step for _, _, step in _optimize._PROGRAMS.values()]
-    assert steps and all(s._cache_size() == 1 for s in steps), [s._cache_size() for s in steps]
+    sizes = [s._cache_size() for s in steps]  # 0: a program built and refused before its first step
+    assert max(sizes) == 1 and all(n <= 1 for n in sizes), sizes
 
 
 @pytest.mark.slow

@@ -145,8 +145,8 @@ def test_float32_agrees_with_float64():
 
 def _compiler_cases():
     """``{name: (function, args)}``: programs the suite compiles with loop emitters
-    (tests/conftest.py): a contact lost and regained, the full model, the board, a gradient
-    and a sweep's metrics."""
+    (tests/conftest.py): a contact lost and regained, the full model (its sincos), a reverse-mode
+    gradient and a sweep's metrics (the board runs the same right-hand side)."""
     from cfc_jax._sweep import rollout_metrics
 
     p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
@@ -163,8 +163,6 @@ def _compiler_cases():
     return dict(
         reduced=(lambda v: cfc_jax.simulate(v, save_every=4, **red), (p,)),
         full=(lambda v: cfc_jax.simulate(v, model="full", t_final=0.3, save_every=10), (q,)),
-        board=(lambda v: cfc_jax.simulate(v, model="full", t_final=0.3, save_every=10, control_period=1e-3,
-                                          sensor_period=1e-4), (q,)),
         grad=(jax.grad(cost), (jnp.array([p.k_k, p.k_c]),)),
         sweep=(metrics, (jnp.array([1e5, 1e6, 1e5, 1e6]), jnp.array([300.0, 300.0, 1000.0, 1000.0]))),
     )

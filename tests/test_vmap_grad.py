@@ -101,11 +101,13 @@ def test_profiles_differentiable_in_their_parameters(profile):
         return _cost(cfc_jax.simulate(q, t_final=0.8, dt=1e-3, save_every=4))
 
     theta = jnp.array([-0.004, 0.235, 2e-3])
-    g = jax.jit(jax.grad(loss))(theta)
-    loss = jax.jit(loss)
+    # one program for the gradient and the differences (the reduced model's backward pass costs
+    # less than compiling a second program)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = value_and_grad(theta)[1]
     for i in range(3):
         e = jnp.zeros(3).at[i].set(abs(theta[i]) * 1e-5)
-        fd = (loss(theta + e) - loss(theta - e)) / (2 * e[i])
+        fd = (value_and_grad(theta + e)[0] - value_and_grad(theta - e)[0]) / (2 * e[i])
         np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9 * abs(float(fd)) + 1e-12)
     assert g[0] != 0
 

@@ -2,6 +2,7 @@
 plain line otherwise; shown on a terminal only unless asked."""
 
 import sys
+import time
 
 import pytest
 
@@ -37,6 +38,10 @@ def test_loaded_work_does_not_count_in_the_rate(capsys):
     pytest.importorskip("tqdm")
     bar = Progress(2_000_000, True, "sweep", "combinations")
     bar.update(1_000_000, skipped=True)
+    # at least 20 ms for the 10 computed ones: their rate is then at most 500/s, while counting
+    # the loaded 10^6 would show more than 1e5/s unless the update took over 10 s (without the
+    # pause a fast machine updated in 98 us: 10 / 98 us = 1e5/s, and the test failed)
+    time.sleep(0.02)
     bar.update(1_000_010)
     shown = str(bar._bar)  # what the terminal shows: "... [elapsed<left, RATE combinations/s]"
     rate = shown.rsplit(", ", 1)[1].split("combinations/s")[0]

@@ -281,15 +281,21 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
             return _forward_value(loss, y, *args)
 
     @jax.jit
-    def step(x, state, exclude, params, scen, cost, lo, hi):
-        (val, aux), g = vg(x, exclude, params, scen, cost)
-        # extra arguments feed a line search (L-BFGS); other transformations ignore them.
-        # optax's L-BFGS mixes int32 and int64 counters: it needs standard promotion.
+    def value_and_grad(x, exclude, params, scen, cost):
+        return vg(x, exclude, params, scen, cost)
+
+    @jax.jit
+    def step(x, state, val, g, exclude, params, scen, cost, lo, hi):
+        # val, g: the objective and its gradient at x (from value_and_grad, or what the line
+        # search of the step before computed there). Extra arguments feed a line search
+        # (L-BFGS); other transformations ignore them. optax's L-BFGS mixes int32 and int64
+        # counters: it needs standard promotion.
         with jax.numpy_dtype_promotion("standard"):
             updates, state = opt.update(g, state, x, value=val, grad=g,
                                         value_fn=lambda y: value_fn(y, exclude, params, scen, cost))
-        x_new = jnp.clip(optax.apply_updates(x, updates), lo, hi)
-        return x_new, state, g, aux
+        moved = optax.apply_updates(x, updates)
+        x_new = jnp.clip(moved, lo, hi)
+        return x_new, state, jnp.any(x_new != moved)
 
     @jax.jit
     def probe(x, exclude, params, scen, cost):
@@ -297,8 +303,19 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
 
     if len(_PROGRAMS) >= 8:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
-    _PROGRAMS[key] = (loss, probe, step)
+    _PROGRAMS[key] = (loss, probe, value_and_grad, step)
     return _PROGRAMS[key]
+
+
+def _from_line_search(state, clipped):
+    """``(objective, gradient)`` at the point a step accepted, as the line search computed
+    them (optax keeps both in its state: ``optax.value_and_grad_from_state``), or ``None``
+    where they are not there (no line search), not finite, or not at the point (the step was
+    clipped to the bounds). Reusing them saves one gradient evaluation per step."""
+    val, g = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
+    if val is None or g is None or bool(clipped) or not np.isfinite(float(val)):
+        return None
+    return val, g
 
 
 def _check_keys(keys):
@@ -396,7 +413,9 @@ def _load_checkpoint(path, ident, treedef, n_leaves):
             else:
                 leaves = [np.asarray(z[f"state_{i}"]) for i in range(n_leaves)]
                 saved = dict(x=np.asarray(z["x"]), step=int(z["step"]), exclude=np.asarray(z["exclude"]),
-                             losses=z["losses"].tolist(), hist=[np.asarray(h) for h in z["gain_history"]])
+                             losses=z["losses"].tolist(), hist=[np.asarray(h) for h in z["gain_history"]],
+                             value=np.asarray(z["value"]), grad=np.asarray(z["grad"]),
+                             healthy=float(z["healthy"]))
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         why = f"it cannot be read ({type(e).__name__}: {e})"
     if why:
@@ -575,8 +594,8 @@ def optimize_gains(
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
            tuple(scen_j), n_scen, str(jnp.result_type(float)), board)
     try:
-        loss, probe, step = _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt,
-                                      cost, board)
+        loss, probe, value_and_grad, step = _programs(key, gains, model, t_final, dt, save_every, aggregate,
+                                                      cvar_alpha, mode, opt, cost, board)
     except TypeError as e:  # the compiled programs are cached by structure: the key must hash
         raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
     args = (params, scen_j, cost_arg)
@@ -616,14 +635,18 @@ def optimize_gains(
         done, losses, hist = saved["step"], saved["losses"], saved["hist"]
         if done > steps:
             raise ValueError(f"checkpoint file {checkpoint} holds {done} steps, more than steps={steps}.")
+    if done:
+        val, g, healthy = jnp.asarray(saved["value"]), jnp.asarray(saved["grad"]), float(saved["healthy"])
+    else:
+        (val, aux), g = value_and_grad(x, exclude, *args)
+        healthy = float(aux[0])  # the aggregate over healthy scenarios (val: +inf once one diverges)
     bar = Progress(steps, progress, "optimize", "steps")
     bar.update(done, skipped=True)
     stopped = None
     t0 = time.perf_counter()
     for k in range(done, int(steps)):
         x_prev = x
-        x, state, g, aux = step(x, state, exclude, *args, lo_j, hi_j)
-        val = float(aux[0])
+        x, state, clipped = step(x, state, val, g, exclude, *args, lo_j, hi_j)
         gd_prev = np.exp(np.asarray(x_prev))
         gd_new = np.exp(np.asarray(x))
         if not np.all(np.isfinite(gd_new)):
@@ -635,20 +658,29 @@ def optimize_gains(
             warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}; the gains of step {k} are kept.",
                           CfcWarning, stacklevel=2)
             break
-        losses.append(val)
+        losses.append(healthy)
         hist.append(gd_prev)
+        reused = _from_line_search(state, clipped)
+        if reused is not None:  # finite: no scenario left healthy diverged, objective == aggregate
+            val, g = reused
+            healthy = float(val)
+        else:
+            (val, aux), g = value_and_grad(x, exclude, *args)
+            healthy = float(aux[0])
         if checkpoint is not None:
+            # with the objective and gradient at x, so that a resumed run takes the same steps
             flat = jax.tree_util.tree_leaves(state)
             write_npz(checkpoint, identity_sha256=np.array(ident), step=np.array(k + 1), x=np.asarray(x),
                       exclude=np.asarray(exclude), losses=np.asarray(losses, dtype=float),
                       gain_history=np.asarray(hist, dtype=float).reshape(len(hist), len(gains)),
+                      value=np.asarray(val), grad=np.asarray(g), healthy=np.array(healthy),
                       **{f"state_{i}": np.asarray(v) for i, v in enumerate(flat)})
-        bar.update(k + 1, extra=f"loss {val:.6g}  " + " ".join(f"{n}={v:.5g}" for n, v in zip(gains, gd_new)))
+        bar.update(k + 1, extra=f"loss {losses[-1]:.6g}  " + " ".join(f"{n}={v:.5g}" for n, v in zip(gains, gd_new)))
         if callback is not None:
-            callback(k, val, dict(zip(gains, gd_new.tolist())))
+            callback(k, losses[-1], dict(zip(gains, gd_new.tolist())))
     bar.close()
-    # the final point, through the same compiled step (its update is discarded)
-    _, _, g, (val, sc_losses, div) = step(x, state, exclude, *args, lo_j, hi_j)
+    # the final point: its aggregate, scenario losses and gradient
+    (_, (val, sc_losses, div)), g = value_and_grad(x, exclude, *args)
     wall = time.perf_counter() - t0
     final = dict(zip(gains, np.exp(np.asarray(x)).tolist()))
     return OptimizeResult(

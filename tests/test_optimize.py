@@ -36,8 +36,8 @@ def test_an_optimization_compiles_its_step_once():
     a = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2, 8000000, t_start=1.5), **kw)
     b = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2.0, 8e6, t_start=1.5), **kw)
     assert a.info["steps_done"] == 2 and a.loss == b.loss
-    steps = [step for _, _, step in _optimize._PROGRAMS.values()]
-    sizes = [s._cache_size() for s in steps]  # 0: a program built and refused before its first step
+    programs = [f for _, _, value_and_grad, step in _optimize._PROGRAMS.values() for f in (value_and_grad, step)]
+    sizes = [f._cache_size() for f in programs]  # 0: a program built and refused before its first step
     assert max(sizes) == 1 and all(n <= 1 for n in sizes), sizes
 
 

@@ -470,7 +470,10 @@ def optimize_gains(
       steps: optimizer iterations, ``>= 0`` (an L-BFGS iteration runs a line search:
         several rollouts).
       optimizer: an optax transformation on the log-gains (default ``default_optimizer()``,
-        L-BFGS; ``adam_optimizer(steps)`` for rough losses).
+        L-BFGS; ``adam_optimizer(steps)`` for rough losses). A state with ``value`` and
+        ``grad`` fields (optax's line searches: zoom, and backtracking with
+        ``store_grad=True``) is taken to hold the objective and gradient at the accepted
+        point, and the next step starts from them instead of evaluating them again.
       bounds: ``{gain: (lo, hi)}`` with ``0 < lo <= hi``; after each update the log-gain
         is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the
@@ -483,8 +486,8 @@ def optimize_gains(
       callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
         the step started from, ``gains`` after its update.
       checkpoint: a ``.npz`` path. After every step the iterate, the optimizer's whole
-        state (L-BFGS memory and line-search state included), the excluded scenarios
-        and the histories are written there atomically; a call with the same arguments
+        state (L-BFGS memory and line-search state included), the objective and gradient at
+        the iterate, the excluded scenarios and the histories are written there atomically; a call with the same arguments
         and an existing file continues from it, and gives the same result, bit for bit,
         as a run that was never interrupted (same code, same machine). A file from
         another optimization (other parameters, scenarios, gains, bounds, settings, cost

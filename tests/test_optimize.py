@@ -41,6 +41,27 @@ def test_an_optimization_compiles_its_step_once():
     assert max(sizes) == 1 and all(n <= 1 for n in sizes), sizes
 
 
+def test_steps_start_from_the_line_search_evaluation(monkeypatch):
+    # L-BFGS: the objective and gradient at each accepted point come from the line search
+    # (optax's state), not from a second evaluation; the steps are those of evaluating afresh
+    from cfc_jax import _optimize
+
+    p = _steady_case(500.0, -0.005)
+    cost = cfc_jax.tracking_cost(2.0, 8e6, t_start=1.5)
+    kw = dict(gains=("k_k",), t_final=2.5, dt=1e-3, steps=4, progress=False)  # the closed-form test's program
+    found = []
+    real = _optimize._from_line_search
+    monkeypatch.setattr(_optimize, "_from_line_search", lambda state, clipped: found.append(real(state, clipped)) or
+                        found[-1])
+    reused = cfc_jax.optimize_gains(p, cost, **kw)
+    assert len(found) == 4 and all(f is not None for f in found)
+    monkeypatch.setattr(_optimize, "_from_line_search", lambda state, clipped: None)  # evaluate every point afresh
+    fresh = cfc_jax.optimize_gains(p, cost, **kw)
+    assert reused.gains["k_k"] == pytest.approx(fresh.gains["k_k"], rel=1e-10)
+    np.testing.assert_allclose(reused.loss_history, fresh.loss_history, rtol=1e-10)
+    assert reused.loss == pytest.approx(fresh.loss, rel=1e-10) and reused.loss < reused.loss_history[0]
+
+
 @pytest.mark.slow
 def test_pareto_front_recovers_closed_form_optima():
     k_e, h = 1000.0, -0.005

@@ -307,15 +307,25 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
     return _PROGRAMS[key]
 
 
+_LINE_SEARCHES = (optax.ScaleByZoomLinesearchState, optax.ScaleByBacktrackingLinesearchState)
+
+
 def _from_line_search(state, clipped):
     """``(objective, gradient)`` at the point a step accepted, as the line search computed
-    them (optax keeps both in its state: ``optax.value_and_grad_from_state``), or ``None``
-    where they are not there (no line search), not finite, or not at the point (the step was
-    clipped to the bounds). Reusing them saves one gradient evaluation per step."""
-    val, g = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
-    if val is None or g is None or bool(clipped) or not np.isfinite(float(val)):
+    them (optax keeps both in its state: ``optax.value_and_grad_from_state``), or ``None``.
+
+    Only where the line search is the last transformation of a chain (``optax.lbfgs``,
+    ``optax.chain(..., scale_by_zoom_linesearch(...))``): its update is then the one applied, and
+    the point it evaluated is the new iterate. Anything after it (a scale, a wrapper) moves the
+    iterate elsewhere, so there, and where the values are missing (no line search, no stored
+    gradient), not finite, or off the point (the step was clipped to the bounds), ``None``:
+    the caller evaluates afresh. Reusing them saves one gradient evaluation per step."""
+    last = state[-1] if type(state) is tuple and state else None
+    if not isinstance(last, _LINE_SEARCHES) or last.grad is None or bool(clipped):
         return None
-    return val, g
+    if not np.isfinite(float(last.value)):
+        return None
+    return last.value, last.grad
 
 
 def _check_keys(keys):
@@ -470,10 +480,10 @@ def optimize_gains(
       steps: optimizer iterations, ``>= 0`` (an L-BFGS iteration runs a line search:
         several rollouts).
       optimizer: an optax transformation on the log-gains (default ``default_optimizer()``,
-        L-BFGS; ``adam_optimizer(steps)`` for rough losses). A state with ``value`` and
-        ``grad`` fields (optax's line searches: zoom, and backtracking with
-        ``store_grad=True``) is taken to hold the objective and gradient at the accepted
-        point, and the next step starts from them instead of evaluating them again.
+        L-BFGS; ``adam_optimizer(steps)`` for rough losses). Where the chain ends in one of
+        optax's line searches (zoom, as ``optax.lbfgs``; backtracking with
+        ``store_grad=True``), the next step starts from the objective and gradient it computed
+        at the accepted point instead of evaluating them again.
       bounds: ``{gain: (lo, hi)}`` with ``0 < lo <= hi``; after each update the log-gain
         is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the

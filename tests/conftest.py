@@ -8,8 +8,10 @@ import tempfile
 # emitters) computes the same to round-off: tests/test_properties.py::
 # test_the_tests_compiler_computes_what_users_get compares the two in a subprocess.
 # CFC_JAX_TEST_DEFAULT_XLA=1 runs the suite with the default emitters.
+# An XLA_FLAGS that names the emitters already is left as it is (the user's choice).
 TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if os.environ.get("CFC_JAX_TEST_DEFAULT_XLA") != "1" and TEST_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+if os.environ.get("CFC_JAX_TEST_DEFAULT_XLA") != "1" and "xla_cpu_use_fusion_emitters" not in os.environ.get(
+        "XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAG).strip()
 
 import jax  # noqa: E402

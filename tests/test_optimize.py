@@ -62,6 +62,40 @@ def test_steps_start_from_the_line_search_evaluation(monkeypatch):
     assert reused.loss == pytest.approx(fresh.loss, rel=1e-10) and reused.loss < reused.loss_history[0]
 
 
+@pytest.mark.parametrize("name", ["lbfgs", "lbfgs then scale", "lbfgs then backtracking", "adam", "if finite"])
+def test_line_search_values_are_reused_only_at_the_new_iterate(name):
+    # what _from_line_search hands the next step must be f and grad f at x + update; where a
+    # transformation after the line search moves the iterate (or none is there), nothing
+    import optax
+
+    from cfc_jax._optimize import _from_line_search
+
+    def f(x):
+        return jnp.sum(jnp.array([1.0, 10.0]) * (x - jnp.array([1.0, 2.0])) ** 2) + jnp.sum(x**4)
+
+    opt = {"lbfgs": optax.lbfgs(), "lbfgs then scale": optax.chain(optax.lbfgs(), optax.scale(0.5)),
+           "lbfgs then backtracking": optax.chain(optax.lbfgs(),
+                                                  optax.scale_by_backtracking_linesearch(5, store_grad=True)),
+           "adam": optax.adam(0.1), "if finite": optax.apply_if_finite(optax.lbfgs(), 3)}[name]
+    x = jnp.array([0.3, -0.4])
+    state = opt.init(x)
+    with jax.numpy_dtype_promotion("standard"):
+        for _ in range(3):
+            v, g = jax.value_and_grad(f)(x)
+            updates, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
+            x = optax.apply_updates(x, updates)
+            got = _from_line_search(state, jnp.array(False))
+            if name in ("lbfgs", "lbfgs then backtracking"):
+                assert got is not None
+            if got is not None:
+                v_new, g_new = jax.value_and_grad(f)(x)
+                assert float(got[0]) == pytest.approx(float(v_new), rel=1e-12)
+                np.testing.assert_allclose(np.asarray(got[1]), np.asarray(g_new), rtol=1e-12, atol=1e-15)
+            assert _from_line_search(state, jnp.array(True)) is None  # clipped: off the point
+    if name in ("lbfgs then scale", "adam"):
+        assert got is None
+
+
 @pytest.mark.slow
 def test_pareto_front_recovers_closed_form_optima():
     k_e, h = 1000.0, -0.005

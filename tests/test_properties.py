@@ -174,7 +174,8 @@ def test_the_tests_compiler_computes_what_users_get():
     # compile time); a user's process uses the default fusion emitters. What every other test
     # concludes holds for what users run only if the two compute the same to round-off: each
     # program, lowered once, compiled both ways.
-    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]  # the tests' setting
+    if "--xla_cpu_use_fusion_emitters=false" not in os.environ.get("XLA_FLAGS", ""):
+        pytest.skip("this run compiles with the default emitters (CFC_JAX_TEST_DEFAULT_XLA=1 or XLA_FLAGS)")
     for name, (f, args) in _compiler_cases().items():
         lowered = jax.jit(f).lower(*args)
         ours = lowered.compile()(*args)

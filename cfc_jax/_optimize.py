@@ -261,9 +261,9 @@ def _strongly_typed(state):
 
 
 def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=()):
-    """``(probe, step)``, compiled once per structure ``key`` and reused by later calls: an
-    optimization rerun with other parameter values, scenario values or tracking weights
-    (or resumed from its checkpoint) compiles nothing."""
+    """``(loss, probe, value_and_grad, step)``, compiled once per structure ``key`` and reused
+    by later calls: an optimization rerun with other parameter values, scenario values or
+    tracking weights (or resumed from its checkpoint) compiles nothing."""
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
@@ -280,9 +280,7 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         def value_fn(y, *args):
             return _forward_value(loss, y, *args)
 
-    @jax.jit
-    def value_and_grad(x, exclude, params, scen, cost):
-        return vg(x, exclude, params, scen, cost)
+    value_and_grad = jax.jit(vg)  # ((objective, aux), gradient) at x
 
     @jax.jit
     def step(x, state, val, g, exclude, params, scen, cost, lo, hi):
@@ -497,8 +495,8 @@ def optimize_gains(
         the step started from, ``gains`` after its update.
       checkpoint: a ``.npz`` path. After every step the iterate, the optimizer's whole
         state (L-BFGS memory and line-search state included), the objective and gradient at
-        the iterate, the excluded scenarios and the histories are written there atomically; a call with the same arguments
-        and an existing file continues from it, and gives the same result, bit for bit,
+        the iterate, the excluded scenarios and the histories are written there atomically;
+        a call with the same arguments and an existing file continues from it, and gives the same result, bit for bit,
         as a run that was never interrupted (same code, same machine). A file from
         another optimization (other parameters, scenarios, gains, bounds, settings, cost
         weights or cost code, optimizer kind, package code) or a damaged one is refused,
@@ -648,11 +646,16 @@ def optimize_gains(
         done, losses, hist = saved["step"], saved["losses"], saved["hist"]
         if done > steps:
             raise ValueError(f"checkpoint file {checkpoint} holds {done} steps, more than steps={steps}.")
+    def evaluate(x):
+        # the objective (+inf once a scenario left healthy diverges), its gradient, and the
+        # aggregate over the healthy scenarios
+        (val, aux), g = value_and_grad(x, exclude, *args)
+        return val, g, float(aux[0])
+
     if done:
         val, g, healthy = jnp.asarray(saved["value"]), jnp.asarray(saved["grad"]), float(saved["healthy"])
     else:
-        (val, aux), g = value_and_grad(x, exclude, *args)
-        healthy = float(aux[0])  # the aggregate over healthy scenarios (val: +inf once one diverges)
+        val, g, healthy = evaluate(x)
     bar = Progress(steps, progress, "optimize", "steps")
     bar.update(done, skipped=True)
     stopped = None
@@ -675,11 +678,9 @@ def optimize_gains(
         hist.append(gd_prev)
         reused = _from_line_search(state, clipped)
         if reused is not None:  # finite: no scenario left healthy diverged, objective == aggregate
-            val, g = reused
-            healthy = float(val)
+            (val, g), healthy = reused, float(reused[0])
         else:
-            (val, aux), g = value_and_grad(x, exclude, *args)
-            healthy = float(aux[0])
+            val, g, healthy = evaluate(x)
         if checkpoint is not None:
             # with the objective and gradient at x, so that a resumed run takes the same steps
             flat = jax.tree_util.tree_leaves(state)

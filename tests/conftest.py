@@ -6,7 +6,7 @@ import tempfile
 # XLA compilation, and this takes 40-50 % off each compile (full-model rollout 1.3 -> 0.9 s,
 # its gradient 3.8 -> 2.3 s, the board 2.3 -> 1.2 s; jax 0.10.2). What users run (the default
 # emitters) computes the same to round-off: tests/test_properties.py::
-# test_the_tests_compiler_computes_what_users_get compares the two in a subprocess.
+# test_the_tests_compiler_computes_what_users_get compiles programs both ways and compares.
 # CFC_JAX_TEST_DEFAULT_XLA=1 runs the suite with the default emitters.
 # An XLA_FLAGS that names the emitters already is left as it is (the user's choice).
 TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"

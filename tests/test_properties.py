@@ -142,7 +142,6 @@ def test_float32_agrees_with_float64():
         assert abs(F_err32 - F_err) < 5e-4 * abs(F_err)
 
 
-
 def _compiler_cases():
     """``{name: (function, args)}``: programs the suite compiles with loop emitters
     (tests/conftest.py): a contact lost and regained, the full model (its sincos), a reverse-mode

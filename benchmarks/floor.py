@@ -14,6 +14,7 @@ on each device, the way ``cfc_jax.sweep`` runs a chunk (each tile's whole run st
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -73,6 +74,8 @@ def main(argv=None):
     ap.add_argument("--devices", type=int, default=2, help="host devices the timed batch is sharded over")
     ap.add_argument("--tile", type=int, default=4096,
                     help="larger batches per device are also timed as lax.map over tiles of this size (0: never)")
+    ap.add_argument("--xla-defaults", action="store_true",
+                    help="compile the step with XLA's defaults instead of cfc_jax.compiler_options()")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
     import cfc_jax
@@ -114,6 +117,7 @@ def main(argv=None):
     if args.devices > 1:
         mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    opts = {} if args.xla_defaults else cfc_jax.compiler_options()  # as simulate compiles
     rows = []
     for B in args.batches:
         n = int(min(1000, max(10, args.sample_steps // B)))
@@ -121,7 +125,7 @@ def main(argv=None):
             return cfc_jax.simulate(p.replace(k_k=k), "full", t_final=n * 1e-4, dt=1e-4, save_every=n,
                                     check_stability=False).q[-1]
 
-        run = jax.jit(jax.vmap(one))
+        run = jax.jit(jax.vmap(one), compiler_options=opts or None)
         kk = jnp.linspace(1000.0, 30000.0, B).astype(args.dtype)
         if sharding is not None:
             kk = jax.device_put(kk, sharding)
@@ -154,13 +158,14 @@ def main(argv=None):
                 spec = jax.sharding.PartitionSpec("batch")
                 share = jax.shard_map(share, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
             t0 = time.perf_counter()
-            tiled = jax.jit(share).lower(kk).compile()
+            tiled = jax.jit(share, compiler_options=opts or None).lower(kk).compile()
             tiled_compile_s = time.perf_counter() - t0
             np.testing.assert_allclose(np.asarray(tiled(kk)), np.asarray(comp(kk)), rtol=1e-5, atol=1e-6)
             tiled_ns = _best(tiled, kk) / (B * n) * 1e9
         floor_ns = (flops / flop_rate + trans / trans_rate) * 1e9
         machine_ns = None if peak_rate is None else (flops / peak_rate + trans / trans_rate) * 1e9
-        rows.append(dict(dtype=args.dtype, batch=B, steps=n, devices=args.devices, compile_s=compile_s,
+        rows.append(dict(xla_options=json.dumps(opts), dtype=args.dtype, batch=B, steps=n, devices=args.devices,
+                         compile_s=compile_s,
                          flops_per_step=flops, transcendentals_per_step=trans, xla_flop_rate_G=flop_rate / 1e9,
                          machine_flop_rate_G=None if peak_rate is None else peak_rate / 1e9,
                          tanh_rate_G=trans_rate / 1e9, sincos_rate_G=sincos_rate / 1e9, xla_floor_ns=floor_ns,

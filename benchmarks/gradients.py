@@ -7,6 +7,7 @@ horizons; and finite differences with the Numba peer.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -30,6 +31,8 @@ def main(argv=None):
     ap.add_argument("--eps-contact", type=float, default=1e-5)
     ap.add_argument("--eps-friction", type=float, default=1e-3)
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each program; the best counts")
+    ap.add_argument("--xla-defaults", action="store_true",
+                    help="compile every program with XLA's defaults instead of cfc_jax.compiler_options()")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
 
@@ -59,13 +62,20 @@ def main(argv=None):
             return rollout_cost
 
         x = jnp.log(kk)
+        # every program as simulate compiles its own (cfc_jax.compiler_options()), or all with
+        # XLA's defaults (--xla-defaults): the ratios compare like with like either way
+        opts = {} if args.xla_defaults else cfc_jax.compiler_options()
+
+        def jit(f, opts=opts):
+            return jax.jit(f, compiler_options=opts or None)
+
         fns = {
-            "forward": jax.jit(make_cost(True)),
-            "reverse+checkpoint": jax.jit(jax.grad(make_cost(True), argnums=(0, 1))),
-            "forward-mode (jacfwd, 1 gain: k_c)": jax.jit(jax.jacfwd(make_cost(True), argnums=1)),
+            "forward": jit(make_cost(True)),
+            "reverse+checkpoint": jit(jax.grad(make_cost(True), argnums=(0, 1))),
+            "forward-mode (jacfwd, 1 gain: k_c)": jit(jax.jacfwd(make_cost(True), argnums=1)),
         }
         if n <= args.no_checkpoint_max:  # without checkpointing XLA keeps ~145 kB per step at batch 64
-            fns["reverse, no checkpoint"] = jax.jit(jax.grad(make_cost(False), argnums=(0, 1)))
+            fns["reverse, no checkpoint"] = jit(jax.grad(make_cost(False), argnums=(0, 1)))
         lowered = {}
         t_fwd = None
         for name, f in fns.items():
@@ -80,7 +90,8 @@ def main(argv=None):
                 jax.block_until_ready(comp(x, 500.0, *extra))
                 run = min(run, time.perf_counter() - t0)
             t_fwd = t_fwd or run
-            rows.append(dict(mode=name, params="argument" if args.params_as_argument else "closed over",
+            rows.append(dict(mode=name, xla_options=json.dumps(opts),
+                             params="argument" if args.params_as_argument else "closed over",
                              model=args.model, batch=args.batch, steps=n, save_every=se, run_s=run,
                              vs_forward=run / t_fwd, temp_MB=None if temp is None else temp / 2**20))
             print_table(rows[-1:], list(rows[-1]))

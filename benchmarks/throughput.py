@@ -8,6 +8,7 @@ reported apart from the run time (best of repeats).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -39,6 +40,8 @@ def main(argv=None):
                     help="host devices for cfc_jax (use_host_devices): the batch is sharded over them")
     ap.add_argument("--repeats", type=int, default=5,
                     help="timed runs of cfc_jax and of the Numba peer; the best counts (this machine's runs vary)")
+    ap.add_argument("--xla-defaults", action="store_true",
+                    help="compile cfc_jax's programs with XLA's defaults instead of cfc_jax.compiler_options()")
     ap.add_argument("--results", default=os.path.join(os.path.dirname(__file__), "results.jsonl"))
     args = ap.parse_args(argv)
 
@@ -61,6 +64,9 @@ def main(argv=None):
         kk = np.linspace(1000.0, 30000.0, B).astype(dtype)
         return kk
 
+    def xla_options():
+        return {} if args.xla_defaults else cfc_jax.compiler_options()
+
     def jax_final(model, integrator, dtype, B):
         # the library's own path: vmap of simulate over k_k, params closed over
         dt, n = args.dt, args.steps
@@ -74,7 +80,8 @@ def main(argv=None):
                     return jnp.stack([r.q[-1, 0], r.q[-1, 1], r.q_dot[-1, 0], r.q_dot[-1, 1]])
                 return jnp.stack([r.c_tau[-1], r.c_n[-1]])
 
-            f = jax.jit(jax.vmap(one))
+            # as simulate itself compiles (cfc_jax.compiler_options(); --xla-defaults: without)
+            f = jax.jit(jax.vmap(one), compiler_options=xla_options() or None)
             kk = jnp.asarray(case(B, dtype))
             if args.devices > 1 and B % args.devices == 0:
                 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
@@ -105,7 +112,8 @@ def main(argv=None):
                     err = _rel(out, ref)
                     rows.append(dict(impl=f"cfc_jax ({args.devices} dev)", model=model, integrator=integrator,
                                      dtype=dtype, batch=B, steps=args.steps, compile_s=first - best, run_s=best,
-                                     Msps=B * args.steps / best / 1e6, rel_err_vs_f64=err))
+                                     Msps=B * args.steps / best / 1e6, rel_err_vs_f64=err,
+                                     xla_options=json.dumps(xla_options())))
                     print_table(rows[-1:], list(rows[-1]))
                     if integrator != "rk4":
                         continue

@@ -20,6 +20,7 @@ from ._closed_form import (
     steady_state,
 )
 from ._closed_loop import MODELS, FullState, ReducedState, initial_state, reduced_normal_rate
+from ._compile import compiler_options
 from ._controller import combined_force_control
 from ._environment import contact, surface
 from ._integrators import INTEGRATORS
@@ -71,6 +72,7 @@ __all__ = [
     "closed_form",
     "code_version",
     "combined_force_control",
+    "compiler_options",
     "contact",
     "contact_margin",
     "default_optimizer",

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _sampled
+from . import _compile, _sampled
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
@@ -280,9 +280,9 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         def value_fn(y, *args):
             return _forward_value(loss, y, *args)
 
-    value_and_grad = jax.jit(vg)  # ((objective, aux), gradient) at x
+    value_and_grad = _compile.jit(vg)  # ((objective, aux), gradient) at x
 
-    @jax.jit
+    @_compile.jit
     def step(x, state, val, g, exclude, params, scen, cost, lo, hi):
         # val, g: the objective and its gradient at x (from value_and_grad, or what the line
         # search of the step before computed there). Extra arguments feed a line search
@@ -295,7 +295,7 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
         x_new = jnp.clip(moved, lo, hi)
         return x_new, state, jnp.any(x_new != moved)
 
-    @jax.jit
+    @_compile.jit
     def probe(x, exclude, params, scen, cost):
         return loss(x, exclude, params, scen, cost)[1][2]
 
@@ -792,7 +792,7 @@ def pareto_front(
             updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
         return optax.apply_updates(x, updates), state, val
 
-    batched = jax.jit(jax.vmap(step))
+    batched = _compile.jit(jax.vmap(step))
     x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
     state = _strongly_typed(jax.vmap(opt.init)(x))
     t0 = time.perf_counter()
@@ -810,7 +810,7 @@ def pareto_front(
         return (jnp.sqrt(jnp.sum(jnp.where(m, r.F_err**2, 0.0)) / n),
                 jnp.sqrt(jnp.sum(jnp.where(m, r.xi**2, 0.0)) / n))
 
-    F, X = jax.jit(jax.vmap(errors))(x)
+    F, X = _compile.jit(jax.vmap(errors))(x)
     return ParetoFront(
         ratios=np.asarray(ratios),
         gains={g: np.exp(np.asarray(x[:, i])) for i, g in enumerate(gains)},

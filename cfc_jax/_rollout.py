@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_loop, _sampled
+from . import _closed_loop, _compile, _sampled
 from ._integrators import INTEGRATORS
 from ._io import CfcWarning
 from ._params import ARRAY_FIELDS, Params, _is_concrete, check_choice
@@ -194,7 +194,7 @@ def signals(p: Params, model: str, ts, xs, bad_at=None, sampling=None) -> dict:
     return {k: mask(v) for k, v in sig.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint", "sampling"))
+@functools.partial(_compile.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint", "sampling"))
 def _run(p: Params, dt, key=None, counts=None, *, model: str, integrator: str, n_seg: int, save_every: int,
          checkpoint: bool = True, sampling=None) -> Rollout:
     # dt and the board's periods (counts) are traced: a new step size or control rate reuses

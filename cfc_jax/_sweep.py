@@ -25,6 +25,7 @@ import numpy as np
 
 from . import _closed_loop, _processes, _sampled
 from ._closed_form import peak_rate, steady_state
+from ._compile import compiler_options
 from ._environment import in_defect
 from ._integrators import INTEGRATORS
 from ._io import Progress, check_folder, code_version, write_json, write_npz
@@ -696,14 +697,11 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
 
 
 def _compiler_options(model: str, dtype) -> dict:
-    """XLA options for a sweep's program, chosen by measurement on a 2-core Intel AVX-512
-    machine (BENCHMARKS.md, "The sweep's program: XLA's emitters"): the reduced model's
-    float64 scan runs 1.3x faster through ``sweep`` with XLA's loop emitters than with the
-    default fusion emitters (74 fusions against 103, the same bits); its float32 scan runs
-    1.3x slower with them, and the full model's gains nothing."""
-    if model == "reduced" and jnp.dtype(dtype) == jnp.float64:
-        return {"xla_cpu_use_fusion_emitters": False}
-    return {}
+    """XLA options for a sweep's program: ``cfc_jax.compiler_options(model, dtype)``
+    (512-bit vectors on AVX-512 CPUs; the loop emitters for the reduced model in float64,
+    1.3x faster through ``sweep`` on the machine of BENCHMARKS.md, "The sweep's program: XLA's
+    emitters")."""
+    return compiler_options(model, dtype)
 
 
 class _Program:

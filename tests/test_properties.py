@@ -179,9 +179,11 @@ def test_the_tests_compiler_computes_what_users_get():
         pytest.skip("this run compiles with the default emitters (CFC_JAX_TEST_DEFAULT_XLA=1 or XLA_FLAGS)")
     from cfc_jax._sweep import _compiler_options
 
-    # the sweep's own program carries options of its own (cfc_jax._sweep._compiler_options)
+    # simulate compiles with cfc_jax.compiler_options() (512-bit vectors on AVX-512 CPUs), and
+    # the sweep's program with options of its own (cfc_jax._sweep._compiler_options)
+    users = {**USERS_XLA, **cfc_jax.compiler_options()}
     sweep_users = {**USERS_XLA, **_compiler_options("reduced", jnp.float64)}
-    cases = [(name, f, args, USERS_XLA) for name, (f, args) in _compiler_cases().items()]
+    cases = [(name, f, args, users) for name, (f, args) in _compiler_cases().items()]
     cases += [("sweep as cfc_jax.sweep compiles it", *_compiler_cases()["sweep"], sweep_users)]
     for name, f, args, options in cases:
         lowered = jax.jit(f).lower(*args)

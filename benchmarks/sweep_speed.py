@@ -10,6 +10,7 @@ of every combination to 1e-9 relative) before its time counts. ``--big`` also ru
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -45,6 +46,7 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
     import numpy as np
     from _util import append_results, machine, print_table
     from peers import model as pm
@@ -70,7 +72,8 @@ def main(argv=None):
             run = time.perf_counter() - t0
         row = dict(impl="cfc_jax.sweep", combinations=N, steps=steps, devices=args.devices,
                    compile_s=first - run if run != first else None,
-                   run_s=run, Msps=N * steps / run / 1e6, n_chunks=res.info["n_chunks"])
+                   run_s=run, Msps=N * steps / run / 1e6, n_chunks=res.info["n_chunks"],
+                   xla_options=json.dumps(cfc_jax.compiler_options("reduced", jnp.result_type(float))))
         rows.append(row)
         print_table(rows[-1:], list(row))
         if args.no_peer or N * steps > 5e8:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 
 import jax
 import jax.numpy as jnp
@@ -27,17 +28,29 @@ VECTOR_WIDTH = {"xla_cpu_prefer_vector_width": 512}
 LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
 
+# CFC_JAX_XLA_DEFAULTS=1: compile everything with XLA's defaults (an opt-out; the choice rests
+# on measurements of one Intel machine)
+OPT_OUT = "CFC_JAX_XLA_DEFAULTS"
+
+
+def parse_cpu_flags(text: str) -> frozenset:
+    """The feature flags of the first processor in ``/proc/cpuinfo`` text (x86 ``flags``, Arm
+    ``Features``)."""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
 @functools.cache
 def cpu_flags() -> frozenset:
     """The CPU's feature flags from ``/proc/cpuinfo`` (Linux); empty where it cannot be read."""
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
+            return parse_cpu_flags(f.read())
     except OSError:
-        pass
-    return frozenset()
+        return frozenset()
 
 
 @functools.cache
@@ -53,26 +66,28 @@ def accepted(options: tuple) -> bool:
     return True
 
 
-def compiler_options(model: str | None = None, dtype=None) -> dict:
+def compiler_options(model: str | None = None, dtype=None, platform: str | None = None) -> dict:
     """XLA compile options for cfc_jax's programs on this machine (a new dict each call).
 
-    ``{"xla_cpu_prefer_vector_width": 512}`` where JAX runs on a CPU with AVX-512, plus the
-    loop emitters for the reduced model in float64 (``model``, ``dtype``: the program's; a
-    sweep passes them). Empty elsewhere, or where this XLA knows neither option. Options only
-    change how XLA generates code: results are the same to round-off (bit for bit in every
-    comparison in BENCHMARKS.md).
+    ``{"xla_cpu_prefer_vector_width": 512}`` where the program runs on a CPU with AVX-512, plus
+    the loop emitters for the reduced model computing in float64 (``model``, ``dtype``: the
+    program's; a sweep passes them; ``platform``: its devices', default JAX's default backend).
+    Each option is left out where this XLA does not know it; all are with
+    ``CFC_JAX_XLA_DEFAULTS=1`` in the environment. Options only change how XLA generates code:
+    results are the same to round-off (bit for bit in every comparison in BENCHMARKS.md).
 
     Example: ``jax.jit(jax.vmap(run), compiler_options=cfc_jax.compiler_options())``.
     """
+    if os.environ.get(OPT_OUT) == "1":
+        return {}
     opts = {}
-    if jax.default_backend() == "cpu":
+    if (platform or jax.default_backend()) == "cpu":
         if "avx512f" in cpu_flags():
             opts.update(VECTOR_WIDTH)
-        if model == "reduced" and dtype is not None and jnp.dtype(dtype) == jnp.float64:
+        # the dtype the program computes in (a Python float is float32 without x64)
+        if model == "reduced" and dtype is not None and jax.dtypes.canonicalize_dtype(dtype) == jnp.float64:
             opts.update(LOOP_EMITTERS)
-    if opts and not accepted(tuple(sorted(opts.items()))):
-        return {}
-    return opts
+    return {k: v for k, v in opts.items() if accepted(((k, v),))}
 
 
 def _top_level() -> bool:
@@ -92,6 +107,10 @@ def jit(fun=None, **kwargs):
     the plain ``jax.jit``: the outer program's options apply."""
     if fun is None:
         return functools.partial(jit, **kwargs)
+    if "compiler_options" in kwargs:
+        raise TypeError("cfc_jax._compile.jit chooses the compiler options itself")
+    # the two jit objects trace ``fun`` separately: a program used both at top level and
+    # inside a transformation is traced once for each
     build = functools.cache(lambda: jax.jit(fun, **kwargs, **_jit_kwargs()))
     plain = functools.cache(lambda: jax.jit(fun, **kwargs))
 

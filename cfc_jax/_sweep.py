@@ -692,16 +692,17 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
             local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
         if len(_COMPILED) >= 8:
             _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[key] = _Program(jax.jit(local), _compiler_options(static["model"], jnp.result_type(float)))
+        _COMPILED[key] = _Program(jax.jit(local), _compiler_options(static["model"], jnp.result_type(float),
+                                                                     devices[0].platform))
     return _COMPILED[key]
 
 
-def _compiler_options(model: str, dtype) -> dict:
-    """XLA options for a sweep's program: ``cfc_jax.compiler_options(model, dtype)``
+def _compiler_options(model: str, dtype, platform: str | None = None) -> dict:
+    """XLA options for a sweep's program: ``cfc_jax.compiler_options(model, dtype, platform)``
     (512-bit vectors on AVX-512 CPUs; the loop emitters for the reduced model in float64,
     1.3x faster through ``sweep`` on the machine of BENCHMARKS.md, "The sweep's program: XLA's
     emitters")."""
-    return compiler_options(model, dtype)
+    return compiler_options(model, dtype, platform)
 
 
 class _Program:

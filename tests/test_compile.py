@@ -5,70 +5,100 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import USERS_XLA
 
 import cfc_jax
 from cfc_jax import _compile
 
+AVX512 = frozenset({"fpu", "avx2", "avx512f", "avx512dq"})
+AVX2 = frozenset({"fpu", "avx2", "fma"})
+
 
 @pytest.fixture
 def fresh(monkeypatch):
-    # the CPU's flags and the acceptance check are cached per process: test them afresh
+    # the acceptance check is cached per process: test it afresh
+    monkeypatch.delenv(_compile.OPT_OUT, raising=False)
     _compile.accepted.cache_clear()
     yield monkeypatch
     _compile.accepted.cache_clear()
 
 
 def test_512_bit_vectors_exactly_where_the_cpu_has_avx512(fresh):
-    fresh.setattr(_compile, "cpu_flags", lambda: frozenset({"fpu", "avx2", "avx512f", "avx512dq"}))
-    assert cfc_jax.compiler_options() == {"xla_cpu_prefer_vector_width": 512}
-    assert cfc_jax.compiler_options("full", jnp.float64) == {"xla_cpu_prefer_vector_width": 512}
-    assert cfc_jax.compiler_options("reduced", jnp.float64) == {"xla_cpu_prefer_vector_width": 512,
-                                                                "xla_cpu_use_fusion_emitters": False}
-    assert cfc_jax.compiler_options("reduced", jnp.float32) == {"xla_cpu_prefer_vector_width": 512}
-    fresh.setattr(_compile, "cpu_flags", lambda: frozenset({"fpu", "avx2", "fma"}))
+    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
+    w, e = {"xla_cpu_prefer_vector_width": 512}, {"xla_cpu_use_fusion_emitters": False}
+    assert cfc_jax.compiler_options() == w
+    assert cfc_jax.compiler_options("full", jnp.float64) == w
+    assert cfc_jax.compiler_options("reduced", jnp.float64) == {**w, **e}
+    assert cfc_jax.compiler_options("reduced", jnp.float32) == w
+    assert cfc_jax.compiler_options("reduced", jnp.float64, platform="gpu") == {}
+    fresh.setattr(_compile, "cpu_flags", lambda: AVX2)
     assert cfc_jax.compiler_options() == {}
-    assert cfc_jax.compiler_options("reduced", "float64") == {"xla_cpu_use_fusion_emitters": False}
+    assert cfc_jax.compiler_options("reduced", "float64") == e
     options = cfc_jax.compiler_options()
     options["x"] = 1  # a new dict each call: a caller's change does not leak into the next
     assert cfc_jax.compiler_options() == {}
+    fresh.setenv(_compile.OPT_OUT, "1")  # the user's opt-out
+    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
+    assert cfc_jax.compiler_options("reduced", jnp.float64) == {}
 
 
-def test_the_cpu_flags_are_this_machines():
-    flags = _compile.cpu_flags()
-    try:
-        with open("/proc/cpuinfo") as f:
-            text = f.read()
-    except OSError:
-        assert flags == frozenset()
-        return
-    assert ("avx512f" in flags) == (" avx512f" in text)
+def test_the_emitters_follow_the_dtype_the_program_computes_in(fresh):
+    # a Python float computes in float32 without x64 (the suite runs with x64: both cases)
+    fresh.setattr(_compile, "cpu_flags", lambda: AVX2)
+    with jax.enable_x64(False):
+        assert cfc_jax.compiler_options("reduced", float) == {}
+        assert cfc_jax.compiler_options("reduced", jnp.float64) == {}
+    with jax.enable_x64(True):
+        assert cfc_jax.compiler_options("reduced", float) == {"xla_cpu_use_fusion_emitters": False}
 
 
-def test_an_xla_without_the_option_gets_none(fresh):
+def test_cpu_flags_from_cpuinfo_text():
+    x86 = "processor\t: 0\nvendor_id\t: GenuineIntel\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n\nprocessor\t: 1\n"
+    assert "avx512f" in _compile.parse_cpu_flags(x86)
+    assert "avx512f" not in _compile.parse_cpu_flags(x86.replace(" avx512f", ""))
+    arm = "processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd evtstrm aes sve\n"
+    assert _compile.parse_cpu_flags(arm) == frozenset({"fp", "asimd", "evtstrm", "aes", "sve"})
+    assert _compile.parse_cpu_flags("") == frozenset()
+
+
+def test_an_unknown_option_is_left_out_alone(fresh):
     assert _compile.accepted((("xla_cpu_prefer_vector_width", 512),))
     assert not _compile.accepted((("xla_cpu_no_such_option_anywhere", True),))
-    fresh.setattr(_compile, "cpu_flags", lambda: frozenset({"avx512f"}))
-    fresh.setattr(_compile, "VECTOR_WIDTH", {"xla_cpu_no_such_option_anywhere": 512})
-    assert cfc_jax.compiler_options() == {}  # the program compiles with XLA's defaults instead
+    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
+    fresh.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": False})
+    assert cfc_jax.compiler_options("reduced", jnp.float64) == {"xla_cpu_prefer_vector_width": 512}
+    fresh.setattr(_compile, "VECTOR_WIDTH", {"xla_cpu_no_such_option_either": 512})
+    assert cfc_jax.compiler_options("reduced", jnp.float64) == {}  # XLA's defaults instead
 
 
+@pytest.mark.skipif("avx512f" not in _compile.cpu_flags(), reason="512-bit vectors need AVX-512")
 def test_512_bit_vectors_compute_the_same_full_model():
-    # whatever this CPU: the option only changes the vector width LLVM is asked for. The full
-    # model (the sincos, the conditionals, contact and friction) at its default step.
+    # at LLVM's -O3, as users compile (the suite's -O0 emits no vector code at all, so both
+    # sides would be the same program): the full model (the sincos, the conditionals, contact
+    # and friction) at its default step, batched so that the loops vectorize
     p = cfc_jax.paper_params()
 
     def run(k_k):
         return cfc_jax.simulate(p.replace(k_k=k_k), "full", t_final=0.05, save_every=50).F_en
 
-    lowered = jax.jit(jax.vmap(run)).lower(jnp.linspace(1e3, 3e4, 16))
-    x = jnp.linspace(1e3, 3e4, 16)
-    a = np.asarray(lowered.compile()(x))
-    b = np.asarray(lowered.compile(dict(_compile.VECTOR_WIDTH))(x))
+    x = jnp.linspace(1e3, 3e4, 64)
+    lowered = jax.jit(jax.vmap(run)).lower(x)
+    a = np.asarray(lowered.compile(USERS_XLA)(x))
+    b = np.asarray(lowered.compile({**USERS_XLA, **_compile.VECTOR_WIDTH})(x))
     np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-9)
     assert np.all(a[:, 1:] < 0)  # in contact, pressing (from zero force at t = 0)
 
 
-def test_cfc_jax_jit_compiles_with_the_options(monkeypatch):
+def test_this_jax_tells_a_top_level_call_from_a_traced_one():
+    # without it cfc_jax's programs would never get the options (the ImportError fallback)
+    from jax._src.core import trace_state_clean  # noqa: F401
+
+    seen = []
+    jax.jit(lambda x: seen.append(_compile._top_level()) or x)(1.0)
+    assert seen == [False] and _compile._top_level()
+
+
+def test_cfc_jax_jit_passes_the_options_at_top_level_only(monkeypatch):
     seen = []
     real = jax.jit
 
@@ -76,11 +106,19 @@ def test_cfc_jax_jit_compiles_with_the_options(monkeypatch):
         seen.append(kw.get("compiler_options"))
         return real(f, **kw)
 
-    monkeypatch.setattr(_compile, "_jit_kwargs", lambda: {"compiler_options": {"xla_cpu_prefer_vector_width": 512}})
+    opts = {"xla_cpu_prefer_vector_width": 512}  # known to every XLA, whatever the CPU
+    monkeypatch.setattr(_compile, "_jit_kwargs", lambda: {"compiler_options": opts})
     monkeypatch.setattr(_compile.jax, "jit", spy)
-    f = _compile.jit(lambda x: 2.0 * x)
+    f = _compile.jit(lambda x: jnp.sin(x) * x)
     assert seen == []  # built at the first call, not when decorated
-    assert float(f(jnp.float64(1.5))) == 3.0
-    assert float(f(jnp.float64(2.5))) == 5.0
-    assert seen == [{"xla_cpu_prefer_vector_width": 512}]
-    assert f._cache_size() == 1
+    assert float(f(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
+    assert seen == [opts]
+    # inside jit, grad, vmap, scan and eval_shape it is a plain jit (JAX refuses options there)
+    assert float(real(f)(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
+    assert float(jax.grad(f)(1.5)) == pytest.approx(np.cos(1.5) * 1.5 + np.sin(1.5), rel=1e-14)
+    np.testing.assert_allclose(jax.vmap(f)(jnp.array([0.5, 1.5])), np.sin([0.5, 1.5]) * [0.5, 1.5], rtol=1e-15)
+    assert jax.lax.scan(lambda c, x: (c + f(x), None), 0.0, jnp.ones(3))[0] == pytest.approx(3 * np.sin(1.0))
+    assert jax.eval_shape(f, jnp.ones(4)).shape == (4,)
+    assert seen == [opts, None]
+    with pytest.raises(TypeError):
+        _compile.jit(lambda x: x, compiler_options={})

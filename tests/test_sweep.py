@@ -69,7 +69,7 @@ def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
 
     if compiler == "users":
         chosen = _sweep._compiler_options
-        monkeypatch.setattr(_sweep, "_compiler_options", lambda m, d: {**USERS_XLA, **chosen(m, d)})
+        monkeypatch.setattr(_sweep, "_compiler_options", lambda m, d, *a: {**USERS_XLA, **chosen(m, d, *a)})
         monkeypatch.setattr(_sweep, "_COMPILED", {})
     p = cfc_jax.case_study_params()
     grid = dict(k_k=np.linspace(0.0, 5000.0, 5), k_e=np.array([500.0, 1000.0, 2000.0, 3000.0]), h=np.array([-0.005, -0.05]))

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import USERS_XLA
 
 import cfc_jax
 from cfc_jax import _compile
@@ -71,22 +70,10 @@ def test_an_unknown_option_is_left_out_alone(fresh):
     assert cfc_jax.compiler_options("reduced", jnp.float64) == {}  # XLA's defaults instead
 
 
-@pytest.mark.skipif("avx512f" not in _compile.cpu_flags(), reason="512-bit vectors need AVX-512")
-def test_512_bit_vectors_compute_the_same_full_model():
-    # at LLVM's -O3, as users compile (the suite's -O0 emits no vector code at all, so both
-    # sides would be the same program): the full model (the sincos, the conditionals, contact
-    # and friction) at its default step, batched so that the loops vectorize
-    p = cfc_jax.paper_params()
-
-    def run(k_k):
-        return cfc_jax.simulate(p.replace(k_k=k_k), "full", t_final=0.05, save_every=50).F_en
-
-    x = jnp.linspace(1e3, 3e4, 64)
-    lowered = jax.jit(jax.vmap(run)).lower(x)
-    a = np.asarray(lowered.compile(USERS_XLA)(x))
-    b = np.asarray(lowered.compile({**USERS_XLA, **_compile.VECTOR_WIDTH})(x))
-    np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-9)
-    assert np.all(a[:, 1:] < 0)  # in contact, pressing (from zero force at t = 0)
+# That 512-bit vectors compute what the suite computes is checked by
+# tests/test_properties.py::test_the_tests_compiler_computes_what_users_get: it compiles the
+# full model, a contact-loss rollout, a gradient and a sweep with XLA's defaults at -O3 plus
+# cfc_jax.compiler_options() (at -O0, as the suite compiles, LLVM emits no vector code at all).
 
 
 def test_this_jax_tells_a_top_level_call_from_a_traced_one():

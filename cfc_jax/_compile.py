@@ -18,7 +18,6 @@ compiles with XLA's defaults unless it is given these, ``jax.jit(f, compiler_opt
 from __future__ import annotations
 
 import functools
-import inspect
 import os
 
 import jax
@@ -100,32 +99,59 @@ def _top_level() -> bool:
     return trace_state_clean()
 
 
+MAX_PROGRAMS = 16  # compiled argument signatures kept per program (the oldest dropped)
+
+
+def _leaf_key(x):
+    # what an executable is specialized to: shape, dtype, weak type and placement of an
+    # array; the type alone of a Python scalar (its value is traced, weakly typed)
+    if isinstance(x, jax.Array):
+        return (x.shape, x.dtype, x.weak_type, x.sharding)
+    if hasattr(x, "dtype") and hasattr(x, "shape"):
+        return (tuple(x.shape), str(x.dtype))
+    return (type(x),)
+
+
 def jit(fun=None, **kwargs):
-    """``jax.jit`` with ``compiler_options()`` where this JAX's ``jit`` takes them and the call
-    is not inside another transformation (decided per call; the options at the first call,
-    so that importing cfc_jax starts no JAX backend). Inside ``jit``, ``vmap`` or ``grad`` it is
-    the plain ``jax.jit``: the outer program's options apply."""
+    """``jax.jit`` that compiles with ``compiler_options()`` when called at top level.
+
+    JAX takes compiler options on a top-level ``jit`` only: called inside ``jit``, ``vmap``
+    or ``grad`` this is the plain ``jax.jit``, part of the outer program (whose options apply),
+    and its trace is shared with the top-level calls. At top level the program is lowered by
+    that same ``jax.jit`` and compiled with the options, once per argument signature (shapes,
+    dtypes, weak types, placements, static arguments; the ``MAX_PROGRAMS`` most recent kept).
+    Without options (another CPU, ``CFC_JAX_XLA_DEFAULTS=1``) every call is the plain ``jit``.
+    The options are read at the first call, so that importing cfc_jax starts no JAX backend."""
     if fun is None:
         return functools.partial(jit, **kwargs)
     if "compiler_options" in kwargs:
         raise TypeError("cfc_jax._compile.jit chooses the compiler options itself")
-    # the two jit objects trace ``fun`` separately: a program used both at top level and
-    # inside a transformation is traced once for each
-    build = functools.cache(lambda: jax.jit(fun, **kwargs, **_jit_kwargs()))
-    plain = functools.cache(lambda: jax.jit(fun, **kwargs))
+    static = kwargs.get("static_argnames", ())
+    static = (static,) if isinstance(static, str) else tuple(static)
+    if kwargs.get("static_argnums") is not None:
+        raise TypeError("cfc_jax._compile.jit takes static arguments by name only")
+    jitted = functools.cache(lambda: jax.jit(fun, **kwargs))
+    options = functools.cache(compiler_options)
+    compiled = {}
 
     @functools.wraps(fun)
     def call(*args, **kw):
-        return (build() if _top_level() else plain())(*args, **kw)
+        opts = options()
+        if not opts or not _top_level():
+            return jitted()(*args, **kw)
+        dyn = {k: v for k, v in kw.items() if k not in static}
+        leaves, tree = jax.tree_util.tree_flatten((args, dyn))
+        key = (tree, tuple(_leaf_key(v) for v in leaves), tuple(sorted((k, kw[k]) for k in kw if k in static)),
+               jax.config.jax_enable_x64)
+        exe = compiled.get(key)
+        if exe is None:
+            exe = jitted().lower(*args, **kw).compile(opts)
+            if len(compiled) >= MAX_PROGRAMS:
+                compiled.pop(next(iter(compiled)))
+            compiled[key] = exe
+        return exe(*args, **dyn)
 
-    call.jitted = build  # the jax.jit object
-    call.lower = lambda *a, **k: build().lower(*a, **k)
-    call._cache_size = lambda: build()._cache_size() + plain()._cache_size()
+    call.jitted = jitted  # the jax.jit object
+    call.lower = lambda *a, **k: jitted().lower(*a, **k)
+    call._cache_size = lambda: jitted()._cache_size() + len(compiled)
     return call
-
-
-def _jit_kwargs() -> dict:
-    opts = compiler_options()
-    if opts and "compiler_options" in inspect.signature(jax.jit).parameters:
-        return {"compiler_options": opts}
-    return {}

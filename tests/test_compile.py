@@ -87,25 +87,28 @@ def test_this_jax_tells_a_top_level_call_from_a_traced_one():
 
 def test_cfc_jax_jit_passes_the_options_at_top_level_only(monkeypatch):
     seen = []
-    real = jax.jit
+    real = jax.stages.Lowered.compile
 
-    def spy(f, **kw):
-        seen.append(kw.get("compiler_options"))
-        return real(f, **kw)
+    def spy(self, compiler_options=None):
+        seen.append(compiler_options)
+        return real(self, compiler_options)
 
     opts = {"xla_cpu_prefer_vector_width": 512}  # known to every XLA, whatever the CPU
-    monkeypatch.setattr(_compile, "_jit_kwargs", lambda: {"compiler_options": opts})
-    monkeypatch.setattr(_compile.jax, "jit", spy)
-    f = _compile.jit(lambda x: jnp.sin(x) * x)
-    assert seen == []  # built at the first call, not when decorated
+    monkeypatch.setattr(_compile, "compiler_options", lambda: dict(opts))
+    monkeypatch.setattr(jax.stages.Lowered, "compile", spy)
+    f = _compile.jit(lambda x, n=1: jnp.sin(x) * x * n, static_argnames="n")
+    assert seen == []
     assert float(f(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
-    assert seen == [opts]
-    # inside jit, grad, vmap, scan and eval_shape it is a plain jit (JAX refuses options there)
-    assert float(real(f)(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
+    assert float(f(2.5)) == pytest.approx(np.sin(2.5) * 2.5, rel=1e-15)  # a Python float: weakly typed
+    assert float(f(jnp.float64(0.5))) == pytest.approx(np.sin(0.5) * 0.5, rel=1e-15)  # compiled before
+    assert float(f(jnp.float64(0.5), n=3)) == pytest.approx(3 * np.sin(0.5) * 0.5, rel=1e-15)  # a new static
+    assert seen == [opts] * 3 and f._cache_size() == 3
+    # inside jit, grad, vmap, scan and eval_shape it is the plain jit (JAX refuses options there)
+    assert float(jax.jit(f)(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
     assert float(jax.grad(f)(1.5)) == pytest.approx(np.cos(1.5) * 1.5 + np.sin(1.5), rel=1e-14)
     np.testing.assert_allclose(jax.vmap(f)(jnp.array([0.5, 1.5])), np.sin([0.5, 1.5]) * [0.5, 1.5], rtol=1e-15)
     assert jax.lax.scan(lambda c, x: (c + f(x), None), 0.0, jnp.ones(3))[0] == pytest.approx(3 * np.sin(1.0))
     assert jax.eval_shape(f, jnp.ones(4)).shape == (4,)
-    assert seen == [opts, None]
+    assert seen == [opts] * 3  # none of them compiled with the options
     with pytest.raises(TypeError):
         _compile.jit(lambda x: x, compiler_options={})

@@ -106,7 +106,7 @@ def _leaf_key(x):
     # what an executable is specialized to: shape, dtype, weak type and placement of an
     # array; the type alone of a Python scalar (its value is traced, weakly typed)
     if isinstance(x, jax.Array):
-        return (x.shape, x.dtype, x.weak_type, x.sharding)
+        return (x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding)  # typed PRNG keys have none
     if hasattr(x, "dtype") and hasattr(x, "shape"):
         return (tuple(x.shape), str(x.dtype))
     return (type(x),)

@@ -103,12 +103,15 @@ def test_cfc_jax_jit_passes_the_options_at_top_level_only(monkeypatch):
     assert float(f(jnp.float64(0.5))) == pytest.approx(np.sin(0.5) * 0.5, rel=1e-15)  # compiled before
     assert float(f(jnp.float64(0.5), n=3)) == pytest.approx(3 * np.sin(0.5) * 0.5, rel=1e-15)  # a new static
     assert seen == [opts] * 3 and f._cache_size() == 3
+    g = _compile.jit(lambda key: jax.random.normal(key, (2,)))  # a typed PRNG key argument
+    np.testing.assert_array_equal(g(jax.random.key(3)), jax.random.normal(jax.random.key(3), (2,)))
+    seen.clear()
     # inside jit, grad, vmap, scan and eval_shape it is the plain jit (JAX refuses options there)
     assert float(jax.jit(f)(jnp.float64(1.5))) == pytest.approx(np.sin(1.5) * 1.5, rel=1e-15)
     assert float(jax.grad(f)(1.5)) == pytest.approx(np.cos(1.5) * 1.5 + np.sin(1.5), rel=1e-14)
     np.testing.assert_allclose(jax.vmap(f)(jnp.array([0.5, 1.5])), np.sin([0.5, 1.5]) * [0.5, 1.5], rtol=1e-15)
     assert jax.lax.scan(lambda c, x: (c + f(x), None), 0.0, jnp.ones(3))[0] == pytest.approx(3 * np.sin(1.0))
     assert jax.eval_shape(f, jnp.ones(4)).shape == (4,)
-    assert seen == [opts] * 3  # none of them compiled with the options
+    assert seen == []  # none of them compiled with the options
     with pytest.raises(TypeError):
         _compile.jit(lambda x: x, compiler_options={})

@@ -18,6 +18,7 @@ compiles with XLA's defaults unless it is given these, ``jax.jit(f, compiler_opt
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 
 import jax
@@ -104,12 +105,32 @@ MAX_PROGRAMS = 16  # compiled argument signatures kept per program (the oldest d
 
 def _leaf_key(x):
     # what an executable is specialized to: shape, dtype, weak type and placement of an
-    # array; the type alone of a Python scalar (its value is traced, weakly typed)
+    # array (whether committed to its device too); the type alone of a Python scalar (its
+    # value is traced, weakly typed)
     if isinstance(x, jax.Array):
-        return (x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding)  # typed PRNG keys have none
+        # typed PRNG keys have no weak_type
+        return (x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding, getattr(x, "committed", True))
     if hasattr(x, "dtype") and hasattr(x, "shape"):
         return (tuple(x.shape), str(x.dtype))
     return (type(x),)
+
+
+def _trace_context():
+    # the global settings jax.jit keys its own cache on (x64, the default device, PRNG
+    # implementation, promotion rules, ...); None where this JAX does not expose them
+    try:
+        from jax._src.config import trace_context
+    except ImportError:
+        return None
+    return trace_context()
+
+
+def _eager_or_debugging() -> bool:
+    # disable_jit runs eagerly, and debug_nans/infs re-run a failing program op by op: both
+    # need jax.jit's own path
+    c = jax.config
+    return bool(getattr(c, "jax_disable_jit", False) or getattr(c, "jax_debug_nans", False)
+                or getattr(c, "jax_debug_infs", False))
 
 
 def jit(fun=None, **kwargs):
@@ -119,8 +140,10 @@ def jit(fun=None, **kwargs):
     or ``grad`` this is the plain ``jax.jit``, part of the outer program (whose options apply),
     and its trace is shared with the top-level calls. At top level the program is lowered by
     that same ``jax.jit`` and compiled with the options, once per argument signature (shapes,
-    dtypes, weak types, placements, static arguments; the ``MAX_PROGRAMS`` most recent kept).
-    Without options (another CPU, ``CFC_JAX_XLA_DEFAULTS=1``) every call is the plain ``jit``.
+    dtypes, weak types, placements, static arguments by type and value, JAX's global settings;
+    the ``MAX_PROGRAMS`` most recent kept). Without options (another CPU,
+    ``CFC_JAX_XLA_DEFAULTS=1``), under ``jax.disable_jit`` or ``debug_nans``/``debug_infs``,
+    with a static argument passed by position or not hashable, every call is the plain ``jit``.
     The options are read at the first call, so that importing cfc_jax starts no JAX backend."""
     if fun is None:
         return functools.partial(jit, **kwargs)
@@ -132,17 +155,31 @@ def jit(fun=None, **kwargs):
         raise TypeError("cfc_jax._compile.jit takes static arguments by name only")
     jitted = functools.cache(lambda: jax.jit(fun, **kwargs))
     options = functools.cache(compiler_options)
+    # how many positional arguments a call may pass before one would be static (a static
+    # passed by position goes through jax.jit's own path)
+    first_static = float("inf")
+    if static:
+        try:
+            names = list(inspect.signature(fun).parameters)
+            first_static = min((names.index(k) for k in static if k in names), default=first_static)
+        except (TypeError, ValueError):
+            first_static = 0
     compiled = {}
 
     @functools.wraps(fun)
     def call(*args, **kw):
         opts = options()
-        if not opts or not _top_level():
+        context = _trace_context()
+        if not opts or context is None or len(args) > first_static or _eager_or_debugging() or not _top_level():
             return jitted()(*args, **kw)
         dyn = {k: v for k, v in kw.items() if k not in static}
         leaves, tree = jax.tree_util.tree_flatten((args, dyn))
-        key = (tree, tuple(_leaf_key(v) for v in leaves), tuple(sorted((k, kw[k]) for k in kw if k in static)),
-               jax.config.jax_enable_x64)
+        key = (tree, tuple(_leaf_key(v) for v in leaves),
+               tuple(sorted((k, type(kw[k]), kw[k]) for k in kw if k in static)), context)
+        try:
+            hash(key)
+        except TypeError:  # an unhashable static: let jax.jit say so
+            return jitted()(*args, **kw)
         exe = compiled.get(key)
         if exe is None:
             exe = jitted().lower(*args, **kw).compile(opts)

@@ -115,3 +115,28 @@ def test_cfc_jax_jit_passes_the_options_at_top_level_only(monkeypatch):
     assert seen == []  # none of them compiled with the options
     with pytest.raises(TypeError):
         _compile.jit(lambda x: x, compiler_options={})
+
+
+def test_cfc_jax_jit_computes_what_jax_jit_does(monkeypatch):
+    # a hostile review's cases: what the cached executable is keyed on must be all that
+    # jax.jit keys its own cache on, or a call must take jax.jit's own path
+    monkeypatch.setattr(_compile, "compiler_options", lambda: {"xla_cpu_prefer_vector_width": 512})
+    f = _compile.jit(lambda x, n: x / n if isinstance(n, int) else x * 0 + 99.0, static_argnames="n")
+    assert float(f(2.0, n=1)) == 2.0 and float(f(2.0, n=1.0)) == 99.0  # equal statics, other types
+    assert float(f(2.0, 4)) == 0.5  # a static by position: jax.jit's path
+    with pytest.raises(ValueError):
+        f(2.0, n=[1])  # not hashable: jax.jit's own error
+    g = _compile.jit(lambda k: jax.random.normal(k, (3,)))
+    key = jax.random.key(0)
+    before = np.asarray(g(key))
+    with jax.threefry_partitionable(not jax.config.jax_threefry_partitionable):  # a global setting
+        np.testing.assert_array_equal(g(key), jax.jit(lambda k: jax.random.normal(k, (3,)))(key))
+    np.testing.assert_array_equal(g(key), before)
+    h = _compile.jit(lambda x: x * 2.0)
+    assert not h(jnp.ones(3)).committed  # uncommitted in, uncommitted out, as with jax.jit
+    assert h(jax.device_put(jnp.ones(3), jax.devices()[0])).committed
+    assert not h(jnp.ones(3)).committed
+    with jax.disable_jit():
+        assert float(h(1.5)) == 3.0  # eager, as jax.jit under disable_jit
+    v = _compile.jit(lambda *xs: sum(xs))  # no statics: any number of positional arguments
+    assert float(v(1.0, 2.0, 3.0)) == 6.0 and v._cache_size() >= 1

@@ -133,8 +133,12 @@ def _eager_or_debugging() -> bool:
                 or getattr(c, "jax_debug_infs", False))
 
 
-def jit(fun=None, **kwargs):
+def jit(fun=None, *, options=None, **kwargs):
     """``jax.jit`` that compiles with ``compiler_options()`` when called at top level.
+
+    ``options``: a function of no arguments giving the options instead (a sweep's program
+    passes its model, dtype and platform to ``compiler_options``); called once, at the first
+    call.
 
     JAX takes compiler options on a top-level ``jit`` only: called inside ``jit``, ``vmap``
     or ``grad`` this is the plain ``jax.jit``, part of the outer program (whose options apply),
@@ -146,7 +150,7 @@ def jit(fun=None, **kwargs):
     with a static argument passed by position or not hashable, every call is the plain ``jit``.
     The options are read at the first call, so that importing cfc_jax starts no JAX backend."""
     if fun is None:
-        return functools.partial(jit, **kwargs)
+        return functools.partial(jit, options=options, **kwargs)
     if "compiler_options" in kwargs:
         raise TypeError("cfc_jax._compile.jit chooses the compiler options itself")
     static = kwargs.get("static_argnames", ())
@@ -154,7 +158,7 @@ def jit(fun=None, **kwargs):
     if kwargs.get("static_argnums") is not None:
         raise TypeError("cfc_jax._compile.jit takes static arguments by name only")
     jitted = functools.cache(lambda: jax.jit(fun, **kwargs))
-    options = functools.cache(compiler_options)
+    options = functools.cache(options or compiler_options)
     # how many positional arguments a call may pass before one would be static (a static
     # passed by position goes through jax.jit's own path)
     first_static = float("inf")

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_loop, _processes, _sampled
+from . import _closed_loop, _compile, _processes, _sampled
 from ._closed_form import peak_rate, steady_state
 from ._compile import compiler_options
 from ._environment import in_defect
@@ -692,8 +692,9 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
             local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
         if len(_COMPILED) >= 8:
             _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[key] = _Program(jax.jit(local), _compiler_options(static["model"], jnp.result_type(float),
-                                                                     devices[0].platform))
+        # compiled once per argument layout with the options chosen for this model, dtype and platform
+        chosen = (static["model"], jnp.result_type(float), devices[0].platform)
+        _COMPILED[key] = _compile.jit(local, options=lambda: _compiler_options(*chosen))
     return _COMPILED[key]
 
 
@@ -703,34 +704,6 @@ def _compiler_options(model: str, dtype, platform: str | None = None) -> dict:
     1.3x faster through ``sweep`` on the machine of BENCHMARKS.md, "The sweep's program: XLA's
     emitters")."""
     return compiler_options(model, dtype, platform)
-
-
-class _Program:
-    """A jitted sweep program compiled with ``options`` once per argument layout (the few
-    most recent kept). Where this XLA does not know an option the program is compiled
-    without it (the same results at default speed), and is from then on; any other
-    compile error is raised."""
-
-    MAX_LAYOUTS = 4
-
-    def __init__(self, jitted, options: dict):
-        self.jitted, self.options, self.compiled = jitted, options, {}
-
-    def __call__(self, cols):
-        spec = tuple((k, v.shape, str(v.dtype), getattr(v, "sharding", None)) for k, v in sorted(cols.items()))
-        if spec not in self.compiled:
-            lowered = self.jitted.lower(cols)
-            try:
-                exe = lowered.compile(self.options or None)
-            except jax.errors.JaxRuntimeError as e:
-                if not self.options or "No such compile option" not in str(e):
-                    raise
-                self.options = {}
-                exe = lowered.compile()
-            if len(self.compiled) >= self.MAX_LAYOUTS:
-                self.compiled.pop(next(iter(self.compiled)))
-            self.compiled[spec] = exe
-        return self.compiled[spec](cols)
 
 
 def _closed_form_grid(params: Params, axes: dict, shape: tuple) -> dict:

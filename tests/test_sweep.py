@@ -182,23 +182,31 @@ def test_grid_over_the_tangential_loop_equals_separate_sweeps():
                 np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15, err_msg=k)
 
 
-def test_a_compile_option_this_xla_lacks_falls_back_to_the_default():
+def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
     # the sweep's programs carry XLA options chosen by measurement; an XLA without one of
     # them must still run the sweep (at default speed), not fail it; other errors still raise
     import jax
     import jax.numpy as jnp
 
-    from cfc_jax._sweep import _Program
+    from cfc_jax import _compile, _sweep
 
     def f(c):
         return {"y": jnp.sin(c["x"]) * 2.0}
 
     cols = {"x": jnp.arange(4.0)}
-    prog = _Program(jax.jit(f), {"xla_cpu_no_such_option_anywhere": True})
-    np.testing.assert_array_equal(prog(cols)["y"], jax.jit(f)(cols)["y"])
-    assert prog.options == {} and len(prog.compiled) == 1  # not tried again for the next layout
-    with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
-        jax.jit(f).lower(cols).compile({"xla_cpu_no_such_option_anywhere": True})
-    bad_value = _Program(jax.jit(f), {"xla_backend_optimization_level": "not a number"})
-    with pytest.raises(jax.errors.JaxRuntimeError):
-        bad_value(cols)
+    _compile.accepted.cache_clear()
+    monkeypatch.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": True})
+    try:
+        chosen = _sweep._compiler_options("reduced", jnp.float64, "cpu")
+        assert "xla_cpu_no_such_option_anywhere" not in chosen
+        prog = _compile.jit(f, options=lambda: _sweep._compiler_options("reduced", jnp.float64, "cpu"))
+        np.testing.assert_array_equal(prog(cols)["y"], jax.jit(f)(cols)["y"])
+        with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
+            jax.jit(f).lower(cols).compile({"xla_cpu_no_such_option_anywhere": True})
+        with pytest.raises(jax.errors.JaxRuntimeError):
+            _compile.accepted((("xla_backend_optimization_level", "not a number"),))
+        bad_value = _compile.jit(f, options=lambda: {"xla_backend_optimization_level": "not a number"})
+        with pytest.raises(jax.errors.JaxRuntimeError):
+            bad_value(cols)
+    finally:
+        _compile.accepted.cache_clear()

@@ -2,7 +2,7 @@
 
 XLA's CPU backend asks LLVM for 256-bit vectors even where the CPU has 512-bit ones
 (AVX-512). On the 2-core Intel AVX-512 machine of BENCHMARKS.md ("Fifth session: 512-bit
-vectors"), ``xla_cpu_prefer_vector_width=512`` made the full model's rollout 1.3x faster in
+vectors"), ``xla_cpu_prefer_vector_width=512`` made the full model's rollout 1.1-1.3x faster in
 float64 and 1.1x in float32 (B 4096, 2 devices, the same bits), and left the reduced
 model's sweep and the reverse-mode gradient as they were. So cfc_jax asks for 512-bit vectors
 where the CPU has them (``avx512f`` in ``/proc/cpuinfo``), and nowhere else.

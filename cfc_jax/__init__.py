@@ -37,7 +37,7 @@ from ._optimize import (
 )
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
 from ._processes import ProcessLost, start_processes
-from ._rollout import DEFAULT_DT, Rollout, check_workspace, settled, simulate
+from ._rollout import CHECKPOINTS, DEFAULT_DT, Rollout, check_workspace, reverse_checkpoint, settled, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, modes
 from ._sweep import SweepResult, rollout_metrics, sweep, use_host_devices
@@ -49,6 +49,7 @@ except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
+    "CHECKPOINTS",
     "DEFAULT_DT",
     "FIELDS",
     "INTEGRATORS",
@@ -88,6 +89,7 @@ __all__ = [
     "peak_rate",
     "reduced_normal_rate",
     "rest_bias",
+    "reverse_checkpoint",
     "rollout_metrics",
     "settled",
     "simulate",

@@ -289,6 +289,10 @@ MODELS = {"reduced": reduced, "full": full}
 # instead of ~80 (full model, B 256, 2000 steps, f64: reverse mode 0.58 -> 0.47 s against a
 # 0.08 s rollout, BENCHMARKS.md). The reduced model's evaluation is cheap as it is.
 REMAT_POLICY = {"reduced": None, "full": jax.checkpoint_policies.save_only_these_names("trig")}
+# With paired stages (``rk4(..., pair_stages=True)``, whose stage input's cotangent is computed
+# once) the transpose recomputes the trigonometry anyway, and keeping nothing is 1.04x faster
+# in reverse mode (BENCHMARKS.md, seventh session); without pairing, keeping it is 1.07x faster.
+PAIRED_REMAT_POLICY = {"reduced": None, "full": jax.checkpoint_policies.nothing_saveable}
 # Whether RK4 runs its stages as a scan (the right-hand side compiled once; see ``rk4``):
 # measured faster to compile and to run for the full model, slower to run for the reduced one.
 SCAN_STAGES = {"reduced": False, "full": True}

@@ -27,7 +27,8 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
     leaves at a time as complex numbers (``_pairs``), so that XLA's CPU backend computes both
     of a pair in one fusion. The full model's two joint accelerations then share their control
     law: 1.09-1.11x faster forward and 1.06-1.37x faster reverse mode (BENCHMARKS.md, sixth
-    session). Same values to round-off. Worth it where every leaf is batched alike (under
+    session); the cotangent of each stage's input is computed once (``_cotangent_once``).
+    Same values to round-off. Worth it where every leaf is batched alike (under
     ``vmap`` a pair is batched if either half is) and only on a CPU (pick it with
     ``pairs_pay()``); ``f`` must return the structure and dtypes of ``x``.
     """
@@ -45,7 +46,10 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
 
     def stage(kp, node):
         h = node * dt
-        k = pack(f(t + h, _axpy(h, unpack(kp), unpack(xp))))
+        y = _axpy(h, unpack(kp), unpack(xp))
+        if pack is not _same:
+            y = unpack(_cotangent_once(pack(y), h))
+        k = pack(f(t + h, y))
         return k, k
 
     if k1 is None:
@@ -61,6 +65,30 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
 
 def _same(v):
     return v
+
+
+@jax.custom_jvp
+def _cotangent_once(zs, h):
+    """``zs`` (a tuple of complex arrays), whose derivative XLA computes once.
+
+    Why: the transpose of a stage's input ``y = x + h k`` sends the cotangent of ``y`` to
+    both ``k`` and ``x``, two arrays of the transposed scan's carry, and XLA's CPU fusion
+    recomputed that whole cotangent (the transposed right-hand side, ~390 operations for the
+    full model's joint rates) once for each. The tangent here is divided by a run-time one,
+    ``1 + 0 h``: XLA does not duplicate a division into several consumers, so the cotangent
+    is computed once and read twice (the transposed stage: 1344 -> 752 operations; reverse
+    mode 1.1-1.5x faster, BENCHMARKS.md, seventh session). Identity in value; the tangent
+    and cotangent are the same numbers (a division by exactly one, finite ``h``) except
+    that a non-finite part turns its partner NaN, as complex division does."""
+    return zs
+
+
+@_cotangent_once.defjvp
+def _cotangent_once_jvp(primals, tangents):
+    (zs, h), (ts, _) = primals, tangents
+    # (the output does not depend on h: its tangent is not needed)
+    one = jax.lax.complex(1.0 + 0.0 * h, 0.0 * h)
+    return zs, tuple(z / one for z in ts)
 
 
 def pairs_pay() -> bool:

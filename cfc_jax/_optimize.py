@@ -37,7 +37,7 @@ from . import _compile, _sampled
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
-from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, seconds, simulate
+from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint, seconds, simulate
 from ._stability import max_stable_dt
 
 AGGREGATES = ("mean", "worst", "cvar")
@@ -174,7 +174,7 @@ def _check_names(names, what):
             raise ValueError(f"{what} names an unknown field {g!r}." + suggest(g, ARRAY_FIELDS))
 
 
-def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None, board=()):
+def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None, board=(), checkpoint=True):
     """``loss(log_gains, exclude, params, scenarios, cost) -> (objective, (aggregate,
     scenario_losses, diverged))``, pure and differentiable. Parameters, scenario values and
     (for a ``TrackingCost``) the cost's weights are arguments, so one compiled program
@@ -197,7 +197,7 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
                 key = jax.random.wrap_key_data(key, impl=key_impl)
             q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
             r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                         key=key, **board)
+                         key=key, checkpoint=checkpoint, **board)
             c = cost(r)
             return jnp.where(r.diverged, 0.0, c), r.diverged
 
@@ -218,9 +218,18 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
 
 
 _DEFAULT_OPT = None
-# ``mode="auto"``: forward mode up to this many gains (measured faster than reverse for 2 and
-# 4 gains on both models, BENCHMARKS.md)
-FORWARD_MAX_GAINS = 4
+# ``mode="auto"``: forward mode up to this many gains, by the checkpoint reverse mode would use
+# (B 256 scenarios, 2000 steps, f64, over a forward evaluation, BENCHMARKS.md seventh session:
+# full model, forward 2.95x / 4.29x / 5.21x for 2 / 3 / 4 gains against reverse 4.24x / 4.53x /
+# 4.40x storing steps and 5.65x / 6.04x / 6.39x storing segments; reduced model, forward
+# 1.80x / 1.94x / 2.36x against 2.88x / 2.72x / 3.08x storing steps)
+FORWARD_MAX_GAINS = {("full", "steps"): 3, ("full", "segments"): 4, ("reduced", "steps"): 4,
+                     ("reduced", "segments"): 4}
+
+
+def _auto_mode(model: str, n_gains: int, remat: str) -> str:
+    """``mode="auto"``: the faster mode for ``n_gains`` gains (``FORWARD_MAX_GAINS``)."""
+    return "forward" if n_gains <= FORWARD_MAX_GAINS[model, remat] else "reverse"
 _PROGRAMS: dict = {}
 
 
@@ -260,14 +269,15 @@ def _strongly_typed(state):
     return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=jnp.result_type(v)), state)
 
 
-def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=()):
+def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=(),
+              checkpoint=True):
     """``(loss, probe, value_and_grad, step)``, compiled once per structure ``key`` and reused
     by later calls: an optimization rerun with other parameter values, scenario values or
     tracking weights (or resumed from its checkpoint) compiles nothing."""
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
-                     cost=None if isinstance(cost, TrackingCost) else cost, board=board)
+                     cost=None if isinstance(cost, TrackingCost) else cost, board=board, checkpoint=checkpoint)
     if mode == "reverse":
         vg = jax.value_and_grad(loss, has_aux=True)
 
@@ -486,10 +496,14 @@ def optimize_gains(
         is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the
         line search then runs in forward mode too), or ``"auto"`` (default): forward for up
-        to ``FORWARD_MAX_GAINS`` gains, reverse beyond. Measured (B 256 scenarios, 2000
+        to ``FORWARD_MAX_GAINS`` gains (3 for the full model where reverse mode stores each
+        step, else 4), reverse beyond. Measured before reverse mode could store steps (B 256 scenarios, 2000
         steps, f64, 2 or 4 gains): forward mode costs 5.3x / 6.7x a rollout on the full
         model against 9.0x / 8.3x for reverse, 2.0x / 2.1x against 3.7x on the reduced one
-        (BENCHMARKS.md). ``info["mode"]`` records the mode used.
+        (BENCHMARKS.md). ``info["mode"]`` records the mode used. Reverse mode stores one
+        state per step where that fits in memory (``simulate``'s ``checkpoint="steps"``,
+        ``reverse_checkpoint``; continuous models), one per saved sample otherwise:
+        ``info["checkpoint"]``.
       progress: print loss and gains per step on a terminal (default: if stderr is one).
       callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
         the step started from, ``gains`` after its update.
@@ -516,8 +530,6 @@ def optimize_gains(
         raise ValueError(f"gains must name distinct fields, got {gains}.")
     check_choice("model", model, MODELS)
     check_choice("mode", mode, ("auto", "reverse", "forward"))
-    if mode == "auto":
-        mode = "forward" if len(gains) <= FORWARD_MAX_GAINS else "reverse"
     check_choice("aggregate", aggregate, AGGREGATES)
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be a whole number >= 0, got {steps!r}.")
@@ -602,11 +614,18 @@ def optimize_gains(
     cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
                 if isinstance(cost, TrackingCost) else None)
     cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
+    # reverse mode stores one state per step where that fits (faster), the continuous models
+    # only (the board's state holds its buffers too)
+    remat = "segments" if sampled else reverse_checkpoint(model, n_scen, n_seg * save_every)
+    if mode == "auto":
+        mode = _auto_mode(model, len(gains), remat)
+    if mode == "forward":
+        remat = "segments"  # (what reverse mode would store; one program key for forward mode)
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
-           tuple(scen_j), n_scen, str(jnp.result_type(float)), board)
+           tuple(scen_j), n_scen, str(jnp.result_type(float)), board, remat)
     try:
         loss, probe, value_and_grad, step = _programs(key, gains, model, t_final, dt, save_every, aggregate,
-                                                      cvar_alpha, mode, opt, cost, board)
+                                                      cvar_alpha, mode, opt, cost, board, remat)
     except TypeError as e:  # the compiled programs are cached by structure: the key must hash
         raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
     args = (params, scen_j, cost_arg)
@@ -707,7 +726,7 @@ def optimize_gains(
         scenario_losses=np.asarray(sc_losses),
         diverged=np.asarray(div),
         wall_s=wall,
-        info=dict(model=model, dt=dt, t_final=t_final, save_every=save_every, steps=steps, mode=mode,
+        info=dict(model=model, dt=dt, t_final=t_final, save_every=save_every, steps=steps, mode=mode, checkpoint=remat,
                   aggregate=aggregate, gains=gains, jax=jax.__version__, resumed_from_step=done,
                   steps_done=len(losses), stopped=stopped, excluded_at_start=np.asarray(exclude).tolist(),
                   code=code_version()),
@@ -768,9 +787,13 @@ def pareto_front(
     opt = default_optimizer()
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
 
+    remat = reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
+    forward = _auto_mode(model, len(gains), remat) == "forward"  # as optimize_gains' mode="auto"
+
     def run_one(log_g):
         q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})
-        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False)
+        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
+                        checkpoint=remat)
 
     def loss(log_g, ratio):
         r = run_one(log_g)
@@ -778,8 +801,6 @@ def pareto_front(
 
     def loss_aux(log_g, ratio):
         return loss(log_g, ratio), None
-
-    forward = len(gains) <= FORWARD_MAX_GAINS  # as optimize_gains' mode="auto"
 
     def step(x, state, ratio):
         if forward:

@@ -27,6 +27,9 @@ from ._stability import max_stable_dt
 # A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
 DIVERGENCE_LIMIT = 1e8
 DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
+# What reverse mode stores of a rollout (``simulate``'s ``checkpoint``): one state per saved
+# sample and per step of the segment being transposed, one state per step, or everything.
+CHECKPOINTS = ("segments", "steps", "none")
 # The step counter is int32 (it indexes the time grid inside the scan).
 MAX_STEPS = 2**31 - 1
 # ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
@@ -113,23 +116,25 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
-    policy = _closed_loop.REMAT_POLICY[model]
+    how = staged(_closed_loop.SCAN_STAGES[model])
+    policy = (_closed_loop.PAIRED_REMAT_POLICY if how["pair_stages"] else _closed_loop.REMAT_POLICY)[model]
     if remat and policy is not None:
         f = jax.checkpoint(f, prevent_cse=False, policy=policy)
 
     def advance(i, t, x):
-        return step(f, t, x, dt, **staged(_closed_loop.SCAN_STAGES[model]))
+        return step(f, t, x, dt, **how)
 
     return _closed_loop.initial_state(p, model), advance, lambda t, x: rhs(p, t, x)[1]
 
 
 def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int,
-              checkpoint: bool = True, sampling=None, counts=None, key=None):
+              checkpoint: str = "segments", sampling=None, counts=None, key=None):
     """The scan of ``simulate`` (unbatched, not jitted; ``sweep`` has its own, which folds
     every step into metrics instead of keeping states).
 
     Runs ``n_seg * save_every`` steps of size ``dt`` (a number or a traced scalar) and
-    keeps the state every ``save_every`` steps.
+    keeps the state every ``save_every`` steps. ``checkpoint``: one of ``CHECKPOINTS``
+    (what reverse mode stores, see ``simulate``).
 
     Returns ``(ts, xs, bad_at, diverged, t_diverged)``. ``xs`` holds finite states
     only: from the divergence on, a run restarts from ``x0`` internally, and ``bad_at``
@@ -139,10 +144,11 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     """
     dtype = jnp.result_type(float)
     dt = jnp.asarray(dt, dtype)
+    check_choice("checkpoint", checkpoint, CHECKPOINTS)
     x0, advance, _ = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
-                            key=key, remat=checkpoint)
+                            key=key, remat=checkpoint != "none")
 
-    if checkpoint:
+    if checkpoint != "none":
         # Also per step: the backward pass of a segment then keeps one state per step and
         # recomputes each step's intermediates just before transposing it, instead of
         # stacking every intermediate of the segment (full model, B 256, 2000 steps, f64:
@@ -165,7 +171,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every)
         return carry, (carry[0], carry[1])
 
-    if checkpoint:
+    if checkpoint == "segments":
         segment = jax.checkpoint(segment)
     bad0, t_bad0 = start_flags(p, sampling, dtype)
     init = (x0, bad0, t_bad0, jnp.array(0, jnp.int32))
@@ -196,7 +202,7 @@ def signals(p: Params, model: str, ts, xs, bad_at=None, sampling=None) -> dict:
 
 @functools.partial(_compile.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint", "sampling"))
 def _run(p: Params, dt, key=None, counts=None, *, model: str, integrator: str, n_seg: int, save_every: int,
-         checkpoint: bool = True, sampling=None) -> Rollout:
+         checkpoint: str = "segments", sampling=None) -> Rollout:
     # dt and the board's periods (counts) are traced: a new step size or control rate reuses
     # the compiled program (only the step count, which sets the scan length, the delay,
     # which sets the buffer, and whether noise is drawn are static).
@@ -346,6 +352,20 @@ def _mem_available() -> float:
         return float("inf")
 
 
+# ``reverse_checkpoint`` stores one state per step up to this much memory
+STEPS_BUDGET = 2**30
+
+
+def reverse_checkpoint(model: str, n_rollouts: int, n_steps: int) -> str:
+    """The faster of ``CHECKPOINTS`` for a reverse-mode gradient through ``n_rollouts``
+    continuous rollouts of ``n_steps`` steps: ``"steps"`` where one state per step of every
+    rollout fits in ``STEPS_BUDGET`` and in a quarter of the free memory, else ``"segments"``."""
+    leaves = len({"reduced": _closed_loop.ReducedState, "full": _closed_loop.FullState}[model]._fields)
+    # the state, and the step's flags and time (one float each, rounding up)
+    n_bytes = float(n_rollouts) * n_steps * (leaves + 2) * jnp.zeros((), float).dtype.itemsize
+    return "steps" if n_bytes <= min(STEPS_BUDGET, 0.25 * _mem_available()) else "segments"
+
+
 def check_memory(n_bytes: float, what: str, hint: str) -> None:
     """Refuse work whose arrays would not fit in the memory this machine has free."""
     avail = _mem_available()
@@ -394,7 +414,7 @@ def simulate(
     save_every: int | None = None,
     integrator: str = "rk4",
     check_stability: bool = True,
-    checkpoint: bool = True,
+    checkpoint: bool | str = True,
     control_period: float | None = None,
     sensor_period: float | None = None,
     delay: int = 0,
@@ -418,12 +438,19 @@ def simulate(
         stability bound (``cfc_jax.max_stable_dt``) with a ``ValueError`` naming it.
         Under ``jit``/``vmap``/``grad`` the bound cannot be evaluated: a run that
         diverges is flagged by ``diverged`` instead.
-      checkpoint: under reverse-mode differentiation, store one state per saved sample
-        and recompute the steps between (``jax.checkpoint``), and within a segment one state
-        per step, each step's intermediates recomputed as it is transposed (of each evaluation
-        of the full model only its trigonometry is kept, ``_closed_loop.REMAT_POLICY``);
-        memory then grows with the number of saved samples, not of steps. No effect on the
-        forward run or on the values of derivatives.
+      checkpoint: what reverse-mode differentiation stores (no effect on the forward run
+        or on the values of derivatives):
+        ``True`` or ``"segments"`` (default): one state per saved sample; the steps between
+        are recomputed (``jax.checkpoint``), and within a segment one state per step, each
+        step's intermediates recomputed as it is transposed. Memory grows with the number of
+        saved samples (plus one segment), not of steps.
+        ``"steps"``: one state per step (6 floats per sample and step for the full model,
+        3 for the reduced one, plus the step's flags), nothing recomputed per segment:
+        1.4-1.6x faster reverse mode (full model, f64, B 256-1024, 2000 steps,
+        BENCHMARKS.md), memory growing with the steps (about 64 B per sample and step in
+        f64 for the full model). ``optimize_gains`` takes it where it fits in memory
+        (``reverse_checkpoint``).
+        ``False`` or ``"none"``: every intermediate of every step (for tests; memory-bound).
       control_period: [s] the full model's controller as it runs on a board
         (``cfc_jax._sampled``): the control is computed every ``control_period`` from the
         latest measurement and held (zero-order hold). ``None`` (and no ``sensor_period``):
@@ -463,8 +490,16 @@ def simulate(
     board = None if sampling is None else sampling.static()
     counts = None if sampling is None else sampling.counts()
     return _run(params, dt, key if sampling is not None and sampling.noisy else None, counts, model=model,
-                integrator=integrator, n_seg=n_seg, save_every=save_every, checkpoint=bool(checkpoint),
+                integrator=integrator, n_seg=n_seg, save_every=save_every, checkpoint=checkpoint_mode(checkpoint),
                 sampling=board)
+
+
+def checkpoint_mode(checkpoint) -> str:
+    """``simulate``'s ``checkpoint`` as one of ``CHECKPOINTS``."""
+    if not isinstance(checkpoint, str):
+        return "segments" if checkpoint else "none"
+    check_choice("checkpoint", checkpoint, CHECKPOINTS)
+    return checkpoint
 
 
 def warn_reduced_limits(p: Params, model: str) -> None:

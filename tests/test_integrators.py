@@ -83,6 +83,28 @@ def test_staged_rk4_equals_the_unrolled_one():
     np.testing.assert_allclose(g[0], g[1], rtol=1e-12)
 
 
+def test_stage_input_cotangent_is_passed_on_unchanged():
+    # the paired stage scan divides its input's tangent by a run-time one (so that XLA
+    # computes that cotangent once): forward and reverse mode must see the same numbers
+    import jax
+    import jax.numpy as jnp
+
+    from cfc_jax._integrators import _cotangent_once
+
+    rng = np.random.default_rng(0)
+    parts = rng.standard_normal((4, 7)) * np.array([1e-300, 1e-10, 1.0, 1e10, 1e300, -0.0, 3.0])
+    zs = (jnp.asarray(parts[0] + 1j * parts[1]), jnp.asarray(parts[2] + 1j * parts[3]))
+    ts = (zs[1], zs[0])
+    out, t_out = jax.jvp(lambda z: _cotangent_once(z, 0.37), (zs,), (ts,))
+    _, vjp = jax.vjp(lambda z: _cotangent_once(z, 0.37), zs)
+    for a, b in zip(out + t_out + vjp(ts)[0], zs + ts + ts):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    # and forward mode through the paired steps agrees with reverse mode
+    fwd = jax.jacfwd(lambda s: sum(jnp.sum(v**2) for v in _run_scaled(s, True)))(1.0)
+    rev = jax.grad(lambda s: sum(jnp.sum(v**2) for v in _run_scaled(s, True)))(1.0)
+    np.testing.assert_allclose(fwd, rev, rtol=1e-12)
+
+
 def _run_scaled(s, staged):
     import jax
     import jax.numpy as jnp

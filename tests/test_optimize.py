@@ -160,6 +160,21 @@ def test_forward_mode_gradient_equals_reverse():
     a = cfc_jax.optimize_gains(p, cost, mode="reverse", **kw)
     b = cfc_jax.optimize_gains(p, cost, mode="forward", **kw)
     assert a.grad_norm == pytest.approx(b.grad_norm, rel=1e-9)
+    # reverse mode stored one state per step (500 of one scenario fit in memory)
+    assert (a.info["mode"], a.info["checkpoint"], b.info["mode"]) == ("reverse", "steps", "forward")
+
+
+def test_reverse_mode_stores_steps_only_where_they_fit():
+    from cfc_jax._optimize import _auto_mode
+
+    assert cfc_jax.reverse_checkpoint("full", 256, 2000) == "steps"  # ~33 MB in f64
+    assert cfc_jax.reverse_checkpoint("full", 4096, 10**5) == "segments"  # ~26 GB
+    budget = cfc_jax._rollout.STEPS_BUDGET
+    per_step = (6 + 2) * 8  # the full model's state, flags and time, f64 (conftest)
+    assert cfc_jax.reverse_checkpoint("full", 1, budget // per_step + 1) == "segments"
+    # forward mode for few gains; the full model's reverse mode storing steps wins from 4 on
+    assert _auto_mode("full", 3, "steps") == "forward" and _auto_mode("full", 4, "steps") == "reverse"
+    assert _auto_mode("full", 4, "segments") == "forward" and _auto_mode("reduced", 5, "steps") == "reverse"
 
 
 def _scans(jaxpr):

@@ -88,9 +88,12 @@ def test_grad_finite_with_exact_model_across_contact_loss(model):
 
     g = jax.jit(jax.grad(loss))(jnp.array([500.0, 100.0]))
     assert np.all(np.isfinite(g)) and np.any(g != 0)
+    # one state per step stored (no segment recomputed) gives the same derivative
+    g_steps = jax.jit(jax.grad(lambda th: loss(th, checkpoint="steps")))(jnp.array([500.0, 100.0]))
+    np.testing.assert_allclose(g_steps, g, rtol=1e-10)
     if model == "full":
-        # what the checkpoints recompute (segments, steps, each evaluation after its named
-        # trigonometry) is what an unchecked backward pass would have stored
+        # what the checkpoints recompute (segments, steps, each evaluation) is what an
+        # unchecked backward pass would have stored
         g_stored = jax.jit(jax.grad(lambda th: loss(th, checkpoint=False)))(jnp.array([500.0, 100.0]))
         np.testing.assert_allclose(g, g_stored, rtol=1e-10)
 

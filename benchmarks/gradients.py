@@ -1,4 +1,5 @@
-"""Gradients: reverse mode with and without jax.checkpoint, and forward mode, against one
+"""Gradients: reverse mode with and without jax.checkpoint (per saved sample, the default; per
+step, checkpoint="steps"), and forward mode, against one
 forward rollout of the same whole-trajectory cost (F_err, xi and U_F at every saved sample);
 time and XLA's temporary memory (from the compiled program's memory analysis), for several
 horizons; and finite differences with the Numba peer.
@@ -72,28 +73,32 @@ def main(argv=None):
         fns = {
             "forward": jit(make_cost(True)),
             "reverse+checkpoint": jit(jax.grad(make_cost(True), argnums=(0, 1))),
+            'reverse, checkpoint="steps"': jit(jax.grad(make_cost("steps"), argnums=(0, 1))),
             "forward-mode (jacfwd, 1 gain: k_c)": jit(jax.jacfwd(make_cost(True), argnums=1)),
         }
         if n <= args.no_checkpoint_max:  # without checkpointing XLA keeps ~145 kB per step at batch 64
             fns["reverse, no checkpoint"] = jit(jax.grad(make_cost(False), argnums=(0, 1)))
-        lowered = {}
-        t_fwd = None
+        extra = (p0,) if args.params_as_argument else ()
+        comps, temps = {}, {}
         for name, f in fns.items():
-            extra = (p0,) if args.params_as_argument else ()
-            comp = lowered.get(name) or f.lower(x, 500.0, *extra).compile()
-            mem = comp.memory_analysis()
-            temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
-            jax.block_until_ready(comp(x, 500.0, *extra))
-            run = float("inf")
-            for _ in range(args.repeats):  # best of: this machine's runs vary by up to 1.5x
+            comps[name] = f.lower(x, 500.0, *extra).compile()
+            mem = comps[name].memory_analysis()
+            temps[name] = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+            jax.block_until_ready(comps[name](x, 500.0, *extra))
+        # the programs take turns, round after round, so that a slow spell of this shared
+        # machine falls on all of them; the best round of each counts (runs vary by up to 1.5x)
+        best = dict.fromkeys(comps, float("inf"))
+        for _ in range(args.repeats):
+            for name, comp in comps.items():
                 t0 = time.perf_counter()
                 jax.block_until_ready(comp(x, 500.0, *extra))
-                run = min(run, time.perf_counter() - t0)
-            t_fwd = t_fwd or run
+                best[name] = min(best[name], time.perf_counter() - t0)
+        for name in comps:
+            temp = temps[name]
             rows.append(dict(mode=name, xla_options=json.dumps(opts),
                              params="argument" if args.params_as_argument else "closed over",
-                             model=args.model, batch=args.batch, steps=n, save_every=se, run_s=run,
-                             vs_forward=run / t_fwd, temp_MB=None if temp is None else temp / 2**20))
+                             model=args.model, batch=args.batch, steps=n, save_every=se, run_s=best[name],
+                             vs_forward=best[name] / best["forward"], temp_MB=None if temp is None else temp / 2**20))
             print_table(rows[-1:], list(rows[-1]))
     # finite differences with the fastest peer (Numba): two extra rollouts per gain
     try:

@@ -172,7 +172,11 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
         return carry, (carry[0], carry[1])
 
     if checkpoint == "segments":
-        segment = jax.checkpoint(segment)
+        # prevent_cse=False, as for the step: inside a scan there is nothing to protect from
+        # XLA's common subexpressions, and with the default XLA compiled the segment's
+        # backward pass into other loops, whose transposed stage held 919 operations instead
+        # of 751 (reverse mode 1.1-1.3x faster without, BENCHMARKS.md seventh session)
+        segment = jax.checkpoint(segment, prevent_cse=False)
     bad0, t_bad0 = start_flags(p, sampling, dtype)
     init = (x0, bad0, t_bad0, jnp.array(0, jnp.int32))
     (_, bad, t_bad, _), (xs, bad_at) = jax.lax.scan(segment, init, None, length=n_seg)

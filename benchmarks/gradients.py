@@ -17,6 +17,60 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 
+def _race(comps, call_args, repeats):
+    """Best time of each compiled program: they take turns, round after round, so that a slow
+    spell of this shared machine falls on all of them (runs vary by up to 1.5x)."""
+    import jax
+
+    best = dict.fromkeys(comps, float("inf"))
+    for _ in range(repeats):
+        for name, comp in comps.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(comp(*call_args))
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def shared_gains(args, p0, dt, rows):
+    """The shape of ``optimize_gains``: ``--batch`` scenarios (the defect depth h), a few
+    gains shared by all of them, forward against reverse mode, each over the forward
+    evaluation of the same loss (what ``FORWARD_MAX_GAINS`` is chosen from)."""
+    import jax
+    import jax.numpy as jnp
+    from _util import print_table
+
+    import cfc_jax
+
+    n = args.horizons[0]
+    se = min(args.save_every, n)
+    hs = jnp.linspace(-0.005, -0.001, args.batch)
+    names = ("k_k", "k_c", "k_FV", "k_FP", "k_FI", "k_FD")
+
+    def make(gains, ck):
+        def cost(lg):
+            def one(h):
+                q = p0.replace(h=h, **{g: jnp.exp(lg[i]) for i, g in enumerate(gains)})
+                r = cfc_jax.simulate(q, args.model, t_final=n * dt, dt=dt, save_every=se, check_stability=False,
+                                     checkpoint=ck)
+                return jnp.mean(r.F_err**2 + 1e6 * r.xi**2)
+            return jnp.mean(jax.vmap(one)(hs))
+        return cost
+
+    for k in args.shared_gains:
+        gains = names[:k]
+        x = jnp.log(jnp.array([float(getattr(p0, g)) for g in gains]))
+        fns = {"forward": make(gains, True), "reverse, segments": jax.grad(make(gains, True)),
+               'reverse, "steps"': jax.grad(make(gains, "steps")), "forward mode (jacfwd)": jax.jacfwd(make(gains, True))}
+        comps = {name: jax.jit(f).lower(x).compile() for name, f in fns.items()}
+        for c in comps.values():
+            jax.block_until_ready(c(x))
+        best = _race(comps, (x,), args.repeats)
+        rows.append(dict(mode="shared gains", model=args.model, batch=args.batch, steps=n, gains=k,
+                         **{f"{name} (x forward)": round(best[name] / best["forward"], 3) for name in comps if name != "forward"},
+                         forward_s=best["forward"]))
+        print_table(rows[-1:], list(rows[-1]))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="example: python benchmarks/gradients.py --horizons 1000 10000 --batch 64")
@@ -34,6 +88,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each program; the best counts")
     ap.add_argument("--xla-defaults", action="store_true",
                     help="compile every program with XLA's defaults instead of cfc_jax.compiler_options()")
+    ap.add_argument("--shared-gains", type=int, nargs="*", default=[],
+                    help="instead: optimize_gains' shape, --batch scenarios sharing this many gains (e.g. 2 3 4), "
+                    "forward against reverse mode, first horizon only")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
 
@@ -50,6 +107,10 @@ def main(argv=None):
     dt = 1e-4 if args.model == "full" else 1e-3
     kk = jnp.linspace(5000.0, 30000.0, args.batch)
     rows = []
+    if args.shared_gains:
+        shared_gains(args, p0, dt, rows)
+        append_results(args.results, rows, {"bench": "gradients-shared-gains", **machine()})
+        return 0
     for n in args.horizons:
         se = min(args.save_every, n)
 
@@ -85,14 +146,7 @@ def main(argv=None):
             mem = comps[name].memory_analysis()
             temps[name] = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
             jax.block_until_ready(comps[name](x, 500.0, *extra))
-        # the programs take turns, round after round, so that a slow spell of this shared
-        # machine falls on all of them; the best round of each counts (runs vary by up to 1.5x)
-        best = dict.fromkeys(comps, float("inf"))
-        for _ in range(args.repeats):
-            for name, comp in comps.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(comp(x, 500.0, *extra))
-                best[name] = min(best[name], time.perf_counter() - t0)
+        best = _race(comps, (x, 500.0, *extra), args.repeats)
         for name in comps:
             temp = temps[name]
             rows.append(dict(mode=name, xla_options=json.dumps(opts),

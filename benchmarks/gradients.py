@@ -44,7 +44,7 @@ def shared_gains(args, p0, dt, rows):
     n = args.horizons[0]
     se = min(args.save_every, n)
     hs = jnp.linspace(-0.005, -0.001, args.batch)
-    names = ("k_k", "k_c", "k_FV", "k_FP", "k_FI", "k_FD")
+    names = ("k_k", "k_c", "k_FV", "k_FP", "k_P", "k_V")
 
     def make(gains, ck):
         def cost(lg):
@@ -90,7 +90,7 @@ def main(argv=None):
                     help="compile every program with XLA's defaults instead of cfc_jax.compiler_options()")
     ap.add_argument("--shared-gains", type=int, nargs="*", default=[],
                     help="instead: optimize_gains' shape, --batch scenarios sharing this many gains (e.g. 2 3 4), "
-                    "forward against reverse mode, first horizon only")
+                    "forward against reverse mode, first horizon only; at most 6: k_k k_c k_FV k_FP k_P k_V")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))
     args = ap.parse_args(argv)
 

@@ -218,13 +218,14 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
 
 
 _DEFAULT_OPT = None
-# ``mode="auto"``: forward mode up to this many gains, by the checkpoint reverse mode would use
-# (B 256 scenarios, 2000 steps, f64, over a forward evaluation, BENCHMARKS.md seventh session:
-# full model, forward 2.95x / 4.29x / 5.21x for 2 / 3 / 4 gains against reverse 4.24x / 4.53x /
-# 4.40x storing steps and 5.65x / 6.04x / 6.39x storing segments; reduced model, forward
-# 1.80x / 1.94x / 2.36x against 2.88x / 2.72x / 3.08x storing steps)
-FORWARD_MAX_GAINS = {("full", "steps"): 3, ("full", "segments"): 4, ("reduced", "steps"): 4,
-                     ("reduced", "segments"): 4}
+# ``mode="auto"``: forward mode up to this many gains, by the checkpoint reverse mode would use.
+# Measured (``benchmarks/gradients.py --shared-gains``: B 256 scenarios, 2000 steps, f64, one
+# core; each over a forward evaluation; BENCHMARKS.md seventh session): full model, forward
+# mode 2.83x / 3.21x / 5.21x for 2 / 3 / 4 gains against reverse 4.66x / 4.07x / 4.46x storing
+# steps and 5.92x / 3.72x / 5.57x storing segments; reduced model, forward 1.70x / 1.91x /
+# 2.69x / 3.05x for 2 / 4 / 5 / 6 gains against 2.69x / 2.81x / 3.12x / 3.37x storing steps.
+FORWARD_MAX_GAINS = {("full", "steps"): 3, ("full", "segments"): 4, ("reduced", "steps"): 6,
+                     ("reduced", "segments"): 6}
 
 
 def _auto_mode(model: str, n_gains: int, remat: str) -> str:
@@ -496,14 +497,13 @@ def optimize_gains(
         is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the
         line search then runs in forward mode too), or ``"auto"`` (default): forward for up
-        to ``FORWARD_MAX_GAINS`` gains (3 for the full model where reverse mode stores each
-        step, else 4), reverse beyond. Measured before reverse mode could store steps (B 256 scenarios, 2000
-        steps, f64, 2 or 4 gains): forward mode costs 5.3x / 6.7x a rollout on the full
-        model against 9.0x / 8.3x for reverse, 2.0x / 2.1x against 3.7x on the reduced one
-        (BENCHMARKS.md). ``info["mode"]`` records the mode used. Reverse mode stores one
-        state per step where that fits in memory (``simulate``'s ``checkpoint="steps"``,
-        ``reverse_checkpoint``; continuous models), one per saved sample otherwise:
-        ``info["checkpoint"]``.
+        to ``FORWARD_MAX_GAINS`` gains (full model: 3 where reverse mode stores each step,
+        else 4; reduced model: 6), reverse beyond, as measured (B 256 scenarios, 2000 steps,
+        f64; ``benchmarks/gradients.py --shared-gains``, BENCHMARKS.md seventh session): full
+        model, 2 gains, forward mode 2.8x a rollout against 4.7x for reverse. ``info["mode"]``
+        records the mode used. Reverse mode stores one state per step where that fits in
+        memory (``simulate``'s ``checkpoint="steps"``, ``reverse_checkpoint``; continuous
+        models), one per saved sample otherwise: ``info["checkpoint"]``.
       progress: print loss and gains per step on a terminal (default: if stderr is one).
       callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
         the step started from, ``gains`` after its update.

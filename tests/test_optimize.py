@@ -174,7 +174,7 @@ def test_reverse_mode_stores_steps_only_where_they_fit():
     assert cfc_jax.reverse_checkpoint("full", 1, budget // per_step + 1) == "segments"
     # forward mode for few gains; the full model's reverse mode storing steps wins from 4 on
     assert _auto_mode("full", 3, "steps") == "forward" and _auto_mode("full", 4, "steps") == "reverse"
-    assert _auto_mode("full", 4, "segments") == "forward" and _auto_mode("reduced", 5, "steps") == "reverse"
+    assert _auto_mode("full", 4, "segments") == "forward" and _auto_mode("reduced", 7, "steps") == "reverse"
 
 
 def _scans(jaxpr):

@@ -88,7 +88,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each program; the best counts")
     ap.add_argument("--xla-defaults", action="store_true",
                     help="compile every program with XLA's defaults instead of cfc_jax.compiler_options()")
-    ap.add_argument("--shared-gains", type=int, nargs="*", default=[],
+    ap.add_argument("--shared-gains", type=int, nargs="+", default=[], choices=range(1, 7), metavar="N",
                     help="instead: optimize_gains' shape, --batch scenarios sharing this many gains (e.g. 2 3 4), "
                     "forward against reverse mode, first horizon only; at most 6: k_k k_c k_FV k_FP k_P k_V")
     ap.add_argument("--results", default=os.path.join(HERE, "results.jsonl"))

@@ -79,6 +79,7 @@ def _cotangent_once(zs, h):
     is computed once and read twice (the transposed stage: 1344 -> 752 operations; reverse
     mode 1.1-1.5x faster, BENCHMARKS.md, seventh session). Identity in value; the tangent
     and cotangent are the same numbers (a division by exactly one, finite ``h``) except
+    that XLA's CPU division flushes subnormal parts to zero and turns -0.0 into +0.0, and
     that a non-finite part turns its partner NaN, as complex division does."""
     return zs
 

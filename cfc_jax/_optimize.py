@@ -2,8 +2,9 @@ r"""Gain design by gradient descent through simulated rollouts (optax).
 
 The paper picks ``k_k`` and ``k_c`` by hand from steady-state formulas (section 5.2).
 Here a cost of the simulated response is minimized over the gains, with the gradient
-taken through the ``lax.scan`` of ``simulate`` (reverse mode, checkpointed per saved
-sample; forward mode on request), for either model, over many scenarios at once.
+taken through the ``lax.scan`` of ``simulate`` (forward mode for a few gains, reverse mode
+beyond, storing one state per step where that fits, else per saved sample), for either model,
+over many scenarios at once.
 
 Known optimum (tested): for the steady-state window cost of the reduced model,
 ``J = w_F F_err^2 + w_xi xi^2`` with ``F_err = k_e h k_k / D``, ``xi = k_FP k_e h / D``,
@@ -224,13 +225,15 @@ _DEFAULT_OPT = None
 # mode 2.83x / 3.21x / 5.21x for 2 / 3 / 4 gains against reverse 4.66x / 4.07x / 4.46x storing
 # steps and 5.92x / 3.72x / 5.57x storing segments; reduced model, forward 1.70x / 1.91x /
 # 2.69x / 3.05x for 2 / 4 / 5 / 6 gains against 2.69x / 2.81x / 3.12x / 3.37x storing steps.
-FORWARD_MAX_GAINS = {("full", "steps"): 3, ("full", "segments"): 4, ("reduced", "steps"): 6,
-                     ("reduced", "segments"): 6}
+FORWARD_MAX_GAINS = {"full": 3, "reduced": 6}
+# (one number per model, not per checkpoint: the choice must not depend on free memory, which
+# would make the same call another optimization, refused on resume; for 4 gains on the full
+# model where reverse mode stores segments, forward mode would be 1.07x faster)
 
 
-def _auto_mode(model: str, n_gains: int, remat: str) -> str:
+def _auto_mode(model: str, n_gains: int) -> str:
     """``mode="auto"``: the faster mode for ``n_gains`` gains (``FORWARD_MAX_GAINS``)."""
-    return "forward" if n_gains <= FORWARD_MAX_GAINS[model, remat] else "reverse"
+    return "forward" if n_gains <= FORWARD_MAX_GAINS[model] else "reverse"
 _PROGRAMS: dict = {}
 
 
@@ -497,13 +500,13 @@ def optimize_gains(
         is clipped into range.
       mode: ``"reverse"`` (``jax.value_and_grad``), ``"forward"`` (``jax.jacfwd``; the
         line search then runs in forward mode too), or ``"auto"`` (default): forward for up
-        to ``FORWARD_MAX_GAINS`` gains (full model: 3 where reverse mode stores each step,
-        else 4; reduced model: 6), reverse beyond, as measured (B 256 scenarios, 2000 steps,
+        to ``FORWARD_MAX_GAINS`` gains (full model: 3, reduced model: 6), reverse beyond,
+        as measured (B 256 scenarios, 2000 steps,
         f64; ``benchmarks/gradients.py --shared-gains``, BENCHMARKS.md seventh session): full
         model, 2 gains, forward mode 2.8x a rollout against 4.7x for reverse. ``info["mode"]``
         records the mode used. Reverse mode stores one state per step where that fits in
         memory (``simulate``'s ``checkpoint="steps"``, ``reverse_checkpoint``; continuous
-        models), one per saved sample otherwise: ``info["checkpoint"]``.
+        models), one per saved sample otherwise: ``info["reverse_checkpoint"]``.
       progress: print loss and gains per step on a terminal (default: if stderr is one).
       callback: ``callback(step, loss, gains)`` after each step: ``loss`` at the gains
         the step started from, ``gains`` after its update.
@@ -618,7 +621,7 @@ def optimize_gains(
     # only (the board's state holds its buffers too)
     remat = "segments" if sampled else reverse_checkpoint(model, n_scen, n_seg * save_every)
     if mode == "auto":
-        mode = _auto_mode(model, len(gains), remat)
+        mode = _auto_mode(model, len(gains))
     if mode == "forward":
         remat = "segments"  # (what reverse mode would store; one program key for forward mode)
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
@@ -727,7 +730,7 @@ def optimize_gains(
         diverged=np.asarray(div),
         wall_s=wall,
         info=dict(model=model, dt=dt, t_final=t_final, save_every=save_every, steps=steps, mode=mode,
-                  checkpoint=remat if mode == "reverse" else None,
+                  reverse_checkpoint=remat if mode == "reverse" else None,
                   aggregate=aggregate, gains=gains, jax=jax.__version__, resumed_from_step=done,
                   steps_done=len(losses), stopped=stopped, excluded_at_start=np.asarray(exclude).tolist(),
                   code=code_version()),
@@ -768,8 +771,9 @@ def pareto_front(
 
     Returns the optimized gains per ratio and the (force error, position error) pairs
     they give: the simulated counterpart of Fig 7's trade-off. Gradients (line search
-    included) in forward mode for up to ``FORWARD_MAX_GAINS`` gains, as ``optimize_gains``'
-    ``mode="auto"``.
+    included) in forward mode for up to ``FORWARD_MAX_GAINS[model]`` gains, as
+    ``optimize_gains``' ``mode="auto"``; reverse mode beyond, storing what
+    ``reverse_checkpoint`` chooses.
     """
     gains = tuple(gains)
     _check_names(gains, "gains")
@@ -789,7 +793,7 @@ def pareto_front(
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
 
     remat = reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
-    forward = _auto_mode(model, len(gains), remat) == "forward"  # as optimize_gains' mode="auto"
+    forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
 
     def run_one(log_g):
         q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})

@@ -2,8 +2,9 @@
 
 ``simulate`` is unbatched and pure in ``params``: ``jax.vmap`` over any field and
 ``jax.grad`` through it both work. The scan is nested (outer: saved samples, inner:
-``save_every`` steps) and the outer body is wrapped in ``jax.checkpoint``, so reverse
-mode stores one state per saved sample and recomputes the steps in between.
+``save_every`` steps). By default the outer body is wrapped in ``jax.checkpoint``, so reverse
+mode stores one state per saved sample and recomputes the steps in between;
+``checkpoint="steps"`` stores one state per step instead (``CHECKPOINTS``).
 """
 
 from __future__ import annotations
@@ -109,7 +110,8 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
     """``(x0, advance(i, t, x) -> x, signals(t, x) -> dict)`` of one run: the continuous closed
     loop (``sampling=None``) or the sampled controller (``cfc_jax._sampled``, with ``counts``).
     ``remat``: checkpoint each right-hand side evaluation with the model's
-    ``_closed_loop.REMAT_POLICY`` (reverse mode only; no effect on values)."""
+    ``_closed_loop.PAIRED_REMAT_POLICY`` where RK4's stages are paired, its ``REMAT_POLICY``
+    elsewhere (reverse mode only; no effect on values)."""
     if sampling is not None:
         return (_sampled.initial(p, sampling), _sampled.stepper(p, sampling, counts, dt, integrator, key),
                 lambda t, x: _sampled.signals(p, t, x))
@@ -364,6 +366,9 @@ def reverse_checkpoint(model: str, n_rollouts: int, n_steps: int) -> str:
     """The faster of ``CHECKPOINTS`` for a reverse-mode gradient through ``n_rollouts``
     continuous rollouts of ``n_steps`` steps: ``"steps"`` where one state per step of every
     rollout fits in ``STEPS_BUDGET`` and in a quarter of the free memory, else ``"segments"``."""
+    check_choice("model", model, _closed_loop.MODELS)
+    if isinstance(n_rollouts, bool) or not isinstance(n_rollouts, (int, np.integer)) or n_rollouts < 1:
+        raise ValueError(f"n_rollouts must be a whole number >= 1, got {n_rollouts!r}.")
     leaves = len({"reduced": _closed_loop.ReducedState, "full": _closed_loop.FullState}[model]._fields)
     # the state, and the step's flags and time (one float each, rounding up)
     n_bytes = float(n_rollouts) * n_steps * (leaves + 2) * jnp.zeros((), float).dtype.itemsize
@@ -450,9 +455,9 @@ def simulate(
         saved samples (plus one segment), not of steps.
         ``"steps"``: one state per step (6 floats per sample and step for the full model,
         3 for the reduced one, plus the step's flags), nothing recomputed per segment:
-        1.4-1.6x faster reverse mode (full model, f64, B 256-1024, 2000 steps,
-        BENCHMARKS.md), memory growing with the steps (about 64 B per sample and step in
-        f64 for the full model). ``optimize_gains`` takes it where it fits in memory
+        1.05-1.45x faster reverse mode than the default (full model, f64, B 256-1024, 2000
+        steps, four runs, BENCHMARKS.md seventh session), memory growing with the steps
+        (about 50 B per sample and step in f64 for the full model). ``optimize_gains`` takes it where it fits in memory
         (``reverse_checkpoint``).
         ``False`` or ``"none"``: every intermediate of every step (for tests; memory-bound).
       control_period: [s] the full model's controller as it runs on a board
@@ -500,8 +505,10 @@ def simulate(
 
 def checkpoint_mode(checkpoint) -> str:
     """``simulate``'s ``checkpoint`` as one of ``CHECKPOINTS``."""
-    if not isinstance(checkpoint, str):
+    if isinstance(checkpoint, (bool, np.bool_)):
         return "segments" if checkpoint else "none"
+    if not isinstance(checkpoint, str):
+        raise TypeError(f"checkpoint must be True, False or one of {CHECKPOINTS}, got {checkpoint!r}.")
     check_choice("checkpoint", checkpoint, CHECKPOINTS)
     return checkpoint
 

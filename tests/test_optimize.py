@@ -161,7 +161,7 @@ def test_forward_mode_gradient_equals_reverse():
     b = cfc_jax.optimize_gains(p, cost, mode="forward", **kw)
     assert a.grad_norm == pytest.approx(b.grad_norm, rel=1e-9)
     # reverse mode stored one state per step (500 of one scenario fit in memory)
-    assert (a.info["mode"], a.info["checkpoint"], b.info["mode"]) == ("reverse", "steps", "forward")
+    assert (a.info["mode"], a.info["reverse_checkpoint"], b.info["mode"]) == ("reverse", "steps", "forward")
 
 
 def test_reverse_mode_stores_steps_only_where_they_fit():
@@ -172,9 +172,18 @@ def test_reverse_mode_stores_steps_only_where_they_fit():
     budget = cfc_jax._rollout.STEPS_BUDGET
     per_step = (6 + 2) * 8  # the full model's state, flags and time, f64 (conftest)
     assert cfc_jax.reverse_checkpoint("full", 1, budget // per_step + 1) == "segments"
-    # forward mode for few gains; the full model's reverse mode storing steps wins from 4 on
-    assert _auto_mode("full", 3, "steps") == "forward" and _auto_mode("full", 4, "steps") == "reverse"
-    assert _auto_mode("full", 4, "segments") == "forward" and _auto_mode("reduced", 7, "steps") == "reverse"
+    # forward mode for few gains, whatever the memory (so that a resumed run is the same run)
+    assert _auto_mode("full", 3) == "forward" and _auto_mode("full", 4) == "reverse"
+    assert _auto_mode("reduced", 6) == "forward" and _auto_mode("reduced", 7) == "reverse"
+    # anything but a bool or one of the names is refused, and so are bad sizes
+    for bad in (None, 0.5, "step", b"steps"):
+        with pytest.raises((TypeError, ValueError)):
+            cfc_jax._rollout.checkpoint_mode(bad)
+    assert [cfc_jax._rollout.checkpoint_mode(v) for v in (True, np.bool_(False), "steps")] == ["segments", "none", "steps"]
+    with pytest.raises(ValueError, match="model"):
+        cfc_jax.reverse_checkpoint("Full", 1, 10)
+    with pytest.raises(ValueError, match="n_rollouts"):
+        cfc_jax.reverse_checkpoint("full", 0, 10)
 
 
 def _scans(jaxpr):

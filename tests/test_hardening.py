@@ -37,7 +37,10 @@ def test_gradient_through_a_diverged_run_is_finite_for_signals_that_read_the_gai
     g = jax.jit(jax.vmap(jax.grad(cost)))(thetas)
     assert np.all(np.isfinite(np.asarray(g)))
     assert not bool(cfc_jax.simulate(p.replace(k_c=1e4), t_final=0.5, dt=1e-3).diverged)
-    np.testing.assert_allclose(g[1], jax.jit(jax.grad(cost))(thetas[1]), rtol=1e-10)
+    # (to round-off: this gradient is defined to ~1e-9 here, where forward and reverse mode,
+    # or the batched and the single program, differ by 1e-9 to 5e-9; a diverged neighbour
+    # leaking into it would give NaN or an error of order one)
+    np.testing.assert_allclose(g[1], jax.jit(jax.grad(cost))(thetas[1]), rtol=1e-8)
 
 
 @pytest.mark.slow

@@ -219,9 +219,9 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
 
 
 _DEFAULT_OPT = None
-# ``mode="auto"``: forward mode up to this many gains, by the checkpoint reverse mode would use.
-# Measured (``benchmarks/gradients.py --shared-gains``: B 256 scenarios, 2000 steps, f64, one
-# core; each over a forward evaluation; BENCHMARKS.md seventh session): full model, forward
+# ``mode="auto"``: forward mode up to this many gains, reverse mode beyond. Measured
+# (``benchmarks/gradients.py --shared-gains``: B 256 scenarios, 2000 steps, f64, one core;
+# each over a forward evaluation; BENCHMARKS.md seventh session): full model, forward
 # mode 2.83x / 3.21x / 5.21x for 2 / 3 / 4 gains against reverse 4.66x / 4.07x / 4.46x storing
 # steps and 5.92x / 3.72x / 5.57x storing segments; reduced model, forward 1.70x / 1.91x /
 # 2.69x / 3.05x for 2 / 4 / 5 / 6 gains against 2.69x / 2.81x / 3.12x / 3.37x storing steps.
@@ -234,6 +234,8 @@ FORWARD_MAX_GAINS = {"full": 3, "reduced": 6}
 def _auto_mode(model: str, n_gains: int) -> str:
     """``mode="auto"``: the faster mode for ``n_gains`` gains (``FORWARD_MAX_GAINS``)."""
     return "forward" if n_gains <= FORWARD_MAX_GAINS[model] else "reverse"
+
+
 _PROGRAMS: dict = {}
 
 

@@ -457,8 +457,8 @@ def simulate(
         3 for the reduced one, plus the step's flags), nothing recomputed per segment:
         1.05-1.45x faster reverse mode than the default (full model, f64, B 256-1024, 2000
         steps, four runs, BENCHMARKS.md seventh session), memory growing with the steps
-        (about 50 B per sample and step in f64 for the full model). ``optimize_gains`` takes it where it fits in memory
-        (``reverse_checkpoint``).
+        (about 50 B per sample and step in f64 for the full model). ``optimize_gains`` and
+        ``pareto_front`` take it where it fits in memory (``reverse_checkpoint``).
         ``False`` or ``"none"``: every intermediate of every step (for tests; memory-bound).
       control_period: [s] the full model's controller as it runs on a board
         (``cfc_jax._sampled``): the control is computed every ``control_period`` from the

@@ -367,8 +367,9 @@ def reverse_checkpoint(model: str, n_rollouts: int, n_steps: int) -> str:
     continuous rollouts of ``n_steps`` steps: ``"steps"`` where one state per step of every
     rollout fits in ``STEPS_BUDGET`` and in a quarter of the free memory, else ``"segments"``."""
     check_choice("model", model, _closed_loop.MODELS)
-    if isinstance(n_rollouts, bool) or not isinstance(n_rollouts, (int, np.integer)) or n_rollouts < 1:
-        raise ValueError(f"n_rollouts must be a whole number >= 1, got {n_rollouts!r}.")
+    for name, v in (("n_rollouts", n_rollouts), ("n_steps", n_steps)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a whole number >= 1, got {v!r}.")
     leaves = len({"reduced": _closed_loop.ReducedState, "full": _closed_loop.FullState}[model]._fields)
     # the state, and the step's flags and time (one float each, rounding up)
     n_bytes = float(n_rollouts) * n_steps * (leaves + 2) * jnp.zeros((), float).dtype.itemsize

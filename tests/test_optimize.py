@@ -184,6 +184,8 @@ def test_reverse_mode_stores_steps_only_where_they_fit():
         cfc_jax.reverse_checkpoint("Full", 1, 10)
     with pytest.raises(ValueError, match="n_rollouts"):
         cfc_jax.reverse_checkpoint("full", 0, 10)
+    with pytest.raises(ValueError, match="n_steps"):
+        cfc_jax.reverse_checkpoint("full", 1, 2.5)
 
 
 def _scans(jaxpr):

@@ -11,6 +11,7 @@ chunks already written.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -81,7 +82,8 @@ TILE = 2048
 # Steps per iteration of the reduced model's step loop where loops are kernels (``use_loop_kernels``):
 # two ran 1.0-1.3x faster than one (best of each, 1.77 against 2.05 s), the same bits (four: no
 # faster, and +9 s to compile); under XLA's thunk runtime two were 0.92x (BENCHMARKS.md, sixth
-# and eighth sessions).
+# and eighth sessions). The accumulators are updated once per iteration, from both steps
+# (``_acc_update``).
 UNROLL = 2
 
 
@@ -101,43 +103,89 @@ class _Acc(NamedTuple):
     n_win_contact: Any  # of which in contact
 
 
-def _acc_init(sig) -> _Acc:
+class _Carried(NamedTuple):
+    """``_Acc`` as the step loop carries it: the batched accumulators two by two as the real
+    and imaginary parts of complex arrays, each pair updated together. XLA's CPU backend
+    computes each array of a loop's carry in a fused loop of its own (``_integrators._pairs``
+    does the same for RK4's stages); a pair is one loop. Values are only packed: every
+    update is the real arithmetic of ``_Acc`` on the parts, bit for bit."""
+
+    n_def: Any
+    t_enter: Any
+    n_win: Any
+    defect_sums: Any  # sum_F2 + i n_free
+    defect_peaks: Any  # xi_ext + i xi_dot_max
+    window_F: Any  # F_lo + i F_hi
+    window_xi: Any  # xi_lo + i xi_hi
+    n_win_contact: Any
+
+
+def _carry(a: _Acc) -> _Carried:
+    c = jax.lax.complex
+    return _Carried(a.n_def, a.t_enter, a.n_win, c(a.sum_F2, a.n_free), c(a.xi_ext, a.xi_dot_max), c(a.F_lo, a.F_hi),
+                    c(a.xi_lo, a.xi_hi), a.n_win_contact)
+
+
+def _uncarry(c: _Carried) -> _Acc:
+    re, im = jnp.real, jnp.imag
+    return _Acc(c.n_def, im(c.defect_sums), re(c.defect_sums), re(c.defect_peaks), im(c.defect_peaks), c.t_enter,
+                re(c.window_F), im(c.window_F), re(c.window_xi), im(c.window_xi), c.n_win, c.n_win_contact)
+
+
+def _acc_init(sig) -> _Carried:
     z = jnp.zeros_like(sig["xi"])
     # what depends on c_tau and time only starts (and, for most grids, stays) unbatched
     u = jnp.zeros_like(sig["c_tau"])
-    return _Acc(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z)
+    return _carry(_Acc(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z))
 
 
-def _acc_update(p, t, sig, acc: _Acc, t_window) -> _Acc:
-    # Masks that depend on time or on c_tau only stay unbatched under vmap when the grid
-    # leaves the tangential loop alone (k_e, k_k, h, k_c, ...): one evaluation per step
-    # for the whole batch, and then a real branch: the defect's accumulators are skipped
-    # before the defect, the window's before the last 10 % (under a batched mask the
-    # conditionals become selects, with the same results).
-    m = in_defect(p, sig["c_tau"])
-    w = t >= t_window
-    xi, F, F_err, xi_dot, contact = sig["xi"], sig["F_en"], sig["F_err"], sig["xi_dot"], sig["in_contact"]
-    dtype = acc.n_def.dtype
+def _defect_step(t, sig, c: _Carried) -> _Carried:
+    xi, F_err, xi_dot, contact = sig["xi"], sig["F_err"], sig["xi_dot"], sig["in_contact"]
+    re, im = jnp.real, jnp.imag
+    sum_F2, n_free, xi_ext, xi_dot_max = re(c.defect_sums), im(c.defect_sums), re(c.defect_peaks), im(c.defect_peaks)
+    return c._replace(
+        n_def=c.n_def + 1.0,
+        defect_sums=jax.lax.complex(sum_F2 + F_err**2, n_free + (~contact).astype(sum_F2.dtype)),
+        defect_peaks=jax.lax.complex(jnp.where(jnp.abs(xi) > jnp.abs(xi_ext), xi, xi_ext),
+                                     jnp.maximum(xi_dot_max, jnp.abs(xi_dot))),
+        t_enter=jnp.where(jnp.isinf(c.t_enter), t, c.t_enter),
+    )
 
-    def defect(acc):
-        return acc._replace(
-            n_def=acc.n_def + 1.0,
-            n_free=acc.n_free + (~contact).astype(dtype),
-            sum_F2=acc.sum_F2 + F_err**2,
-            xi_ext=jnp.where(jnp.abs(xi) > jnp.abs(acc.xi_ext), xi, acc.xi_ext),
-            xi_dot_max=jnp.maximum(acc.xi_dot_max, jnp.abs(xi_dot)),
-            t_enter=jnp.where(jnp.isinf(acc.t_enter), t, acc.t_enter),
-        )
 
-    def window(acc):
-        return acc._replace(
-            F_lo=jnp.minimum(acc.F_lo, F), F_hi=jnp.maximum(acc.F_hi, F),
-            xi_lo=jnp.minimum(acc.xi_lo, xi), xi_hi=jnp.maximum(acc.xi_hi, xi),
-            n_win=acc.n_win + 1.0, n_win_contact=acc.n_win_contact + contact.astype(dtype),
-        )
+def _window_step(t, sig, c: _Carried) -> _Carried:
+    xi, F, contact = sig["xi"], sig["F_en"], sig["in_contact"]
+    re, im = jnp.real, jnp.imag
+    return c._replace(
+        window_F=jax.lax.complex(jnp.minimum(re(c.window_F), F), jnp.maximum(im(c.window_F), F)),
+        window_xi=jax.lax.complex(jnp.minimum(re(c.window_xi), xi), jnp.maximum(im(c.window_xi), xi)),
+        n_win=c.n_win + 1.0, n_win_contact=c.n_win_contact + contact.astype(c.n_win_contact.dtype),
+    )
 
-    acc = jax.lax.cond(m, defect, lambda a: a, acc)
-    return jax.lax.cond(w, window, lambda a: a, acc)
+
+def _acc_update(p, steps, acc: _Carried, t_window) -> _Carried:
+    """The accumulators after the consecutive steps ``[(t, sig), ...]``, in order.
+
+    Masks that depend on time or on c_tau only stay unbatched under vmap when the grid
+    leaves the tangential loop alone (k_e, k_k, h, k_c, ...): one evaluation per step
+    for the whole batch, and then a real branch: the defect's accumulators are skipped
+    before the defect, the window's before the last 10 % (under a batched mask the
+    conditionals become selects, with the same results). Several steps are folded into
+    one update (one fused loop per accumulator pair instead of one per step): within the
+    branch each step's contribution is selected by its own mask, which keeps exactly what
+    skipping it would have kept, so the values are those of updating step by step."""
+    ms = [in_defect(p, sig["c_tau"]) for _, sig in steps]
+    ws = [t >= t_window for t, _ in steps]
+
+    def fold(update, masks):
+        def branch(c):
+            for (t, sig), m in zip(steps, masks):
+                new = update(t, sig, c)
+                c = new if len(steps) == 1 else jax.tree_util.tree_map(lambda a, b: jnp.where(m, a, b), new, c)
+            return c
+        return branch
+
+    acc = jax.lax.cond(functools.reduce(jnp.logical_or, ms), fold(_defect_step, ms), lambda a: a, acc)
+    return jax.lax.cond(functools.reduce(jnp.logical_or, ws), fold(_window_step, ws), lambda a: a, acc)
 
 
 def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int, sampling=None,
@@ -174,31 +222,38 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
         def advance(i, t, x):
             return adv(i, t, x), sig_fn(t, x)
 
-    def one_step(carry, k):
-        x, acc, t_bad, xi_first, i = carry
-        t = i.astype(dtype) * dt
-        x_new, sig = advance(i, t, x)
-        acc = _acc_update(p, t, sig, acc, t_window)
-        xi_first = jnp.where(k == 0, sig["xi"], xi_first)  # xi at the segment's first step: a saved sample
-        # diverged <=> t_bad < inf: one array carried for both (a boolean array of its own costs
-        # a fused loop of its own per step)
-        t_bad = jnp.where(~_healthy(x_new) & (t_bad == jnp.inf), t + dt, t_bad)
-        return (x_new, acc, t_bad, xi_first, i + 1), None
+    def steps(carry, n):  # n steps, their accumulators updated once
+        x, acc, t_bad, i = carry
+        done = []
+        for j in range(n):
+            t = (i + j).astype(dtype) * dt
+            x_new, sig = advance(i + j, t, x)
+            done.append((t, sig))
+            # diverged <=> t_bad < inf: one array carried for both (a boolean array of its own
+            # costs a fused loop of its own per step)
+            t_bad = jnp.where(~_healthy(x_new) & (t_bad == jnp.inf), t + dt, t_bad)
+            x = x_new
+        return (x, _acc_update(p, done, acc, t_window), t_bad, i + n), None
+
+    # (measured for the reduced model's continuous loop only; the full model's step is large
+    # enough that a second copy would mostly add compile time)
+    n = UNROLL if model == "reduced" and sampling is None and _compile.loop_kernels() else 1
+    group, unroll = (n, 1) if save_every % n == 0 else (1, n)
 
     def segment(carry, _):
-        # (measured for the reduced model's continuous loop only; the full model's step is
-        # large enough that a second copy would mostly add compile time)
-        unroll = UNROLL if model == "reduced" and sampling is None and _compile.loop_kernels() else 1
-        carry, _ = jax.lax.scan(one_step, carry, jnp.arange(save_every), unroll=unroll)
-        return carry, carry[3]
+        # xi at the segment's first step, a saved sample, from its state (not carried through
+        # every step: one evaluation per segment instead of a select per step)
+        xi_first = sig_fn(carry[3].astype(dtype) * dt, carry[0])["xi"]
+        carry, _ = jax.lax.scan(lambda c, _: steps(c, group), carry, None, length=save_every // group, unroll=unroll)
+        return carry, xi_first
 
     sig0 = sig_fn(jnp.zeros((), dtype), x0)
     _, t_bad0 = start_flags(p, sampling, dtype)  # (bad at 0 <=> t_bad0 = 0)
-    init = (x0, _acc_init(sig0), t_bad0, sig0["xi"], jnp.array(0, jnp.int32))
-    (x_end, acc, t_bad, _, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
+    init = (x0, _acc_init(sig0), t_bad0, jnp.array(0, jnp.int32))
+    (x_end, acc, t_bad, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
     bad = t_bad < jnp.inf
     sig_end = sig_fn(horizon, x_end)
-    acc = _acc_update(p, horizon, sig_end, acc, t_window)
+    acc = _uncarry(_acc_update(p, [(horizon, sig_end)], acc, t_window))
     xi = jnp.concatenate([xi_saved, sig_end["xi"][None]])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
     return ts, xi, sig_end, acc, bad, t_bad

@@ -231,3 +231,32 @@ def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
             bad_value(cols)
     finally:
         _compile.accepted.cache_clear()
+
+
+def test_steps_folded_into_one_update_equal_step_by_step(monkeypatch):
+    # Where loops are kernels the reduced model's step loop takes two steps per iteration and
+    # updates its accumulators once, from both; each step's contribution is then selected by
+    # its own mask. Compared with one step per iteration, bit for bit, where the masks change
+    # between the two steps of an iteration: the defect entered at different steps (x_defect
+    # swept, so the mask is batched), the settling window opening at an odd step (1010 steps,
+    # from step 909 on), contact lost, and runs diverging.
+    from cfc_jax import _compile, _sweep
+
+    monkeypatch.setattr(_compile, "loop_kernels", lambda: True)
+    p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0)
+    # the defect entered at steps 483, 484 and 487; runs with k_c = 0.5 and 2 kg/s diverge at
+    # steps 4 and 7
+    grid = dict(x_defect=np.array([0.23, 0.23003, 0.2301]), k_c=np.array([0.5, 2.0, 100.0]),
+                k_k=np.array([0.0, 24000.0]), k_e=np.array([500.0, 1e5]), h=np.array([-0.002, -0.05]))
+    got = {}
+    for n in (2, 1):
+        monkeypatch.setattr(_sweep, "UNROLL", n)
+        monkeypatch.setattr(_sweep, "_COMPILED", {})
+        got[n] = cfc_jax.sweep(p, grid, t_final=1.01, dt=1e-3, n_save=505, check_stability=False)
+    a, b = got[2], got[1]
+    assert a.info["save_every"] == 2
+    steps = np.round(a.t_diverged[np.isfinite(a.t_diverged)] / 1e-3)
+    assert {4, 7} <= set(steps) and not a.diverged.all()
+    assert np.nanmax(a.contact_lost) > 0 and a.settled.any()
+    for k in a.metrics:
+        np.testing.assert_array_equal(a.metrics[k], b.metrics[k], err_msg=k)

@@ -82,18 +82,29 @@ def reduced(p: Params, t, x: ReducedState):
     F_en, chi = contact(p, x.c_n - s)
     c_n_dot = reduced_normal_rate(p, F_d, F_d_dot, F_en, chi, s_dot, x.c_n)
     dx = ReducedState(x.v_tau, a_tau, c_n_dot)
+    return dx, reduced_signals(p, t, x, dx)
 
+
+def reduced_signals(p: Params, t, x: ReducedState, dx: ReducedState) -> dict:
+    """The signals of ``Rollout`` of the reduced model at ``(t, x)``, given its derivative
+    ``dx = reduced(p, t, x)[0]`` (the division of eq 45 is not done again). ``reduced``
+    returns these; a sweep computes them where its accumulators are updated, from the
+    states and derivatives its steps keep anyway."""
+    F_d, F_d_dot, _ = desired_force(p, t)
+    s, s_x = surface_and_slope(p, x.c_tau)
+    s_dot = s_x * x.v_tau
+    F_en, chi = contact(p, x.c_n - s)
+    c_n_dot = dx.c_n
     k_hat = k_e_hat(p)
     xi0_dot = F_d_dot / k_hat
     F_err = F_d - F_en
     F_err_dot = F_d_dot - p.k_e * chi * (c_n_dot - s_dot)
     xi, xi_dot = x.c_n - F_d / k_hat, c_n_dot - xi0_dot
     fc = combined_force_control(p, F_err, F_err_dot, xi, xi_dot)
-    signals = dict(
+    return dict(
         c_tau=x.c_tau, c_n=x.c_n, F_en=F_en, F_err=F_err, xi=xi, xi_dot=xi_dot,
         U_n=fc.U_n, U_v=fc.U_v, U_F=fc.U_F, in_contact=(x.c_n - s) < 0, surface=s,
     )
-    return dx, signals
 
 
 class Measurement(NamedTuple):
@@ -283,6 +294,8 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
 
 
 MODELS = {"reduced": reduced, "full": full}
+# The signals from a state and its derivative, where a model has them apart (``reduced_signals``).
+SIGNALS = {"reduced": reduced_signals}
 # What reverse mode keeps of each right-hand side evaluation (``jax.checkpoint`` policies;
 # None: no checkpoint around it). The full model keeps its trigonometry and recomputes the
 # rest when it transposes a stage: the stage scan then stacks six residuals per stage

@@ -163,7 +163,9 @@ def _window_step(t, sig, c: _Carried) -> _Carried:
 
 
 def _acc_update(p, steps, acc: _Carried, t_window) -> _Carried:
-    """The accumulators after the consecutive steps ``[(t, sig), ...]``, in order.
+    """The accumulators after the consecutive steps ``[(t, c_tau, signals), ...]``, in order
+    (``signals()`` gives the step's signals: called inside the conditionals, so that what it
+    computes is fused into the accumulators' loops instead of written out for them).
 
     Masks that depend on time or on c_tau only stay unbatched under vmap when the grid
     leaves the tangential loop alone (k_e, k_k, h, k_c, ...): one evaluation per step
@@ -173,13 +175,13 @@ def _acc_update(p, steps, acc: _Carried, t_window) -> _Carried:
     one update (one fused loop per accumulator pair instead of one per step): within the
     branch each step's contribution is selected by its own mask, which keeps exactly what
     skipping it would have kept, so the values are those of updating step by step."""
-    ms = [in_defect(p, sig["c_tau"]) for _, sig in steps]
-    ws = [t >= t_window for t, _ in steps]
+    ms = [in_defect(p, c_tau) for _, c_tau, _ in steps]
+    ws = [t >= t_window for t, _, _ in steps]
 
     def fold(update, masks):
         def branch(c):
-            for (t, sig), m in zip(steps, masks):
-                new = update(t, sig, c)
+            for (t, _, sig), m in zip(steps, masks):
+                new = update(t, sig(), c)
                 c = new if len(steps) == 1 else jax.tree_util.tree_map(lambda a, b: jnp.where(m, a, b), new, c)
             return c
         return branch
@@ -212,23 +214,33 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
         f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
         sig_fn = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
 
+        later = _closed_loop.SIGNALS.get(model)
+
         def advance(i, t, x):
             dx, sig = rhs(p, t, x)
-            return step(f, t, x, dt, k1=dx, **staged(_closed_loop.SCAN_STAGES[model])), sig
+            x_new = step(f, t, x, dt, k1=dx, **staged(_closed_loop.SCAN_STAGES[model]))
+            # The signals from the state and its derivative, which the step keeps anyway,
+            # computed inside the accumulators' conditionals: values passed into a conditional
+            # are written out first, a loop each (eight per two steps), while values computed
+            # inside fuse into the accumulators' loops. The reduced sweep ran 1.18x faster;
+            # the state's rounding changes (LLVM contracts multiply-adds in other places), by
+            # 3e-13 relative after 10^4 steps (BENCHMARKS.md, ninth session).
+            return x_new, sig["c_tau"], (lambda: later(p, t, x, dx)) if later else (lambda: sig)
     else:
         x0, adv, sig_fn = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
                                  key=key)
 
         def advance(i, t, x):
-            return adv(i, t, x), sig_fn(t, x)
+            sig = sig_fn(t, x)
+            return adv(i, t, x), sig["c_tau"], lambda: sig
 
     def steps(carry, n):  # n steps, their accumulators updated once
         x, acc, t_bad, i = carry
         done = []
         for j in range(n):
             t = (i + j).astype(dtype) * dt
-            x_new, sig = advance(i + j, t, x)
-            done.append((t, sig))
+            x_new, c_tau, sig = advance(i + j, t, x)
+            done.append((t, c_tau, sig))
             # diverged <=> t_bad < inf: one array carried for both (a boolean array of its own
             # costs a fused loop of its own per step)
             t_bad = jnp.where(~_healthy(x_new) & (t_bad == jnp.inf), t + dt, t_bad)
@@ -253,7 +265,7 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
     (x_end, acc, t_bad, _), xi_saved = jax.lax.scan(segment, init, None, length=n_seg)
     bad = t_bad < jnp.inf
     sig_end = sig_fn(horizon, x_end)
-    acc = _uncarry(_acc_update(p, [(horizon, sig_end)], acc, t_window))
+    acc = _uncarry(_acc_update(p, [(horizon, sig_end["c_tau"], lambda: sig_end)], acc, t_window))
     xi = jnp.concatenate([xi_saved, sig_end["xi"][None]])
     ts = jnp.arange(n_seg + 1, dtype=dtype) * (save_every * dt)
     return ts, xi, sig_end, acc, bad, t_bad

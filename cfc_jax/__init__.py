@@ -39,7 +39,7 @@ from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat
 from ._processes import ProcessLost, start_processes
 from ._rollout import CHECKPOINTS, DEFAULT_DT, Rollout, check_workspace, reverse_checkpoint, settled, simulate
 from ._sincos import sincos
-from ._stability import max_stable_dt, modes
+from ._stability import max_stable_dt, max_stable_dts, modes
 from ._sweep import SweepResult, rollout_metrics, sweep, use_host_devices
 from ._trajectory import desired_tangential
 
@@ -83,6 +83,7 @@ __all__ = [
     "k_e_hat",
     "loop_kernels",
     "max_stable_dt",
+    "max_stable_dts",
     "modes",
     "optimize_gains",
     "paper_params",

@@ -39,7 +39,7 @@ from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest
 from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint, seconds, simulate
-from ._stability import max_stable_dt
+from ._stability import max_stable_dts
 
 AGGREGATES = ("mean", "worst", "cvar")
 
@@ -574,11 +574,11 @@ def optimize_gains(
         n_scen *= n_k
 
     def check_stable(gvals, skip=()) -> str | None:
-        for i, q in enumerate(scen_params):
-            if i in skip:
-                continue
-            q = q.replace(**dict(zip(gains, (float(v) for v in gvals))))
-            bound = max_stable_dt(q, model, "rk4", t_final, sampled)[0]
+        new = dict(zip(gains, (float(v) for v in gvals)))
+        idx = [i for i in range(len(scen_params)) if i not in skip]
+        # one bisection for all scenarios (max_stable_dts), the first one beyond its bound reported
+        bounds = max_stable_dts([scen_params[i].replace(**new) for i in idx], model, "rk4", t_final, sampled)
+        for i, bound in zip(idx, bounds):
             if dt > bound:
                 where = f" in scenario {i}" if scenarios else ""
                 gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))

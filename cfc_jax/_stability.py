@@ -111,9 +111,40 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     return out
 
 
-def _stable(lams, integrator, dt) -> bool:
-    z = np.asarray(lams) * dt
-    return bool(np.all(np.abs(amplification(integrator, z)) <= 1.0 + 1e-12))
+def _limits(mode_lists, integrator: str):
+    """``max_stable_dt``'s bisection for several mode lists at once: ``(dt_max, limiting)``,
+    arrays ``(n,)`` of the largest stable steps [s] and of the index of each list's limiting
+    mode.
+
+    Why batched: a sweep checks the step on up to 64 combinations, and one bisection is 60
+    rounds of NumPy calls on a few numbers (~3 ms, mostly call overhead): 64 in a row took
+    0.21 s, most of a 4096-combination sweep's call. The lists are padded with zero modes,
+    which any step keeps stable (``R(0) = 1``); each row takes the steps it took alone.
+    """
+    rows = []
+    for ms in mode_lists:
+        # An unstable loop diverges at any step size; bound the step by the stable modes.
+        rows.append([m[0] for m in ms if m[0].real <= 1e-9] or [m[0] for m in ms])
+    lams = np.zeros((len(rows), max(len(r) for r in rows)), complex)
+    pad = np.ones(lams.shape, bool)
+    for i, r in enumerate(rows):
+        lams[i, : len(r)], pad[i, : len(r)] = r, False
+    lo = np.zeros(len(rows))
+    hi = 10.0 / np.maximum(np.abs(lams).max(axis=1), 1e-12)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        ok = np.all(np.abs(amplification(integrator, lams * mid[:, None])) <= 1.0 + 1e-12, axis=1)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    # the limiting mode: the one that goes unstable just above the bound (padding never is)
+    z = np.abs(amplification(integrator, lams * (hi * 1.0001)[:, None]))
+    z[pad] = -np.inf
+    worst = np.argmax(z, axis=1)
+    # back to each list's own index (the stable modes were kept in order)
+    limiting = []
+    for ms, w in zip(mode_lists, worst):
+        kept = [i for i, m in enumerate(ms) if m[0].real <= 1e-9] or list(range(len(ms)))
+        limiting.append(kept[int(w)])
+    return lo, np.array(limiting)
 
 
 def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float = 10.0, sampled: bool = False):
@@ -122,14 +153,12 @@ def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float
     Needs concrete, unbatched parameters.
     """
     ms = modes(p, model, t_final, sampled)
-    # An unstable loop diverges at any step size; bound the step by the stable modes.
-    ms = [m for m in ms if m[0].real <= 1e-9] or ms
-    lams = np.array([m[0] for m in ms])
-    fastest = ms[int(np.argmax(np.abs(lams)))]
-    lo, hi = 0.0, 10.0 / max(abs(fastest[0]), 1e-12)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _stable(lams, integrator, mid) else (lo, mid)
-    # the limiting mode: the one that goes unstable just above the bound
-    z = np.abs(amplification(integrator, lams * hi * 1.0001))
-    return lo, ms[int(np.argmax(z))]
+    (bound,), (worst,) = _limits([ms], integrator)
+    return float(bound), ms[int(worst)]
+
+
+def max_stable_dts(ps, model: str, integrator: str = "rk4", t_final: float = 10.0, sampled: bool = False):
+    """``max_stable_dt``'s bounds [s] for a sequence of concrete, unbatched parameters, as one
+    array ``(n,)``: the same numbers, found together."""
+    ms = [modes(p, model, t_final, sampled) for p in ps]
+    return _limits(ms, integrator)[0] if ms else np.zeros(0)

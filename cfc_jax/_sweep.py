@@ -44,7 +44,7 @@ from ._rollout import (
     start_flags,
     system,
 )
-from ._stability import max_stable_dt
+from ._stability import max_stable_dts
 
 FORMAT = "cfc_jax.sweep/2"
 
@@ -410,17 +410,18 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64, s
     rng = np.random.default_rng(0)
     shape = [len(axes[n]) for n in names]
     extra = np.stack([rng.integers(0, s, size=max(0, n_check - len(corners))) for s in shape], axis=1)
-    bound, worst = np.inf, None
     base = {k: np.asarray(getattr(params, k)) for k in ARRAY_FIELDS}
-    for idx in np.concatenate([corners, extra]):
+    picks = np.concatenate([corners, extra])
+    ps = []
+    for idx in picks:
         # values already validated by _grid_axes: no Params construction per combination
         vals = dict(base, **{n: np.asarray(axes[n][i]) for n, i in zip(names, idx)})
-        p = _unflatten(params.profile, [vals[k] for k in ARRAY_FIELDS])
+        ps.append(_unflatten(params.profile, [vals[k] for k in ARRAY_FIELDS]))
         if model == "full":
-            check_workspace(p, t_final)
-        b = max_stable_dt(p, model, integrator, t_final, sampled)[0]
-        if b < bound:
-            bound, worst = b, {n: float(axes[n][i]) for n, i in zip(names, idx)}
+            check_workspace(ps[-1], t_final)
+    bounds = max_stable_dts(ps, model, integrator, t_final, sampled)  # one bisection for all
+    at = int(np.argmin(bounds))
+    bound, worst = float(bounds[at]), {n: float(axes[n][i]) for n, i in zip(names, picks[at])}
     if dt is None:
         return auto_dt(model, bound), bound
     if check and dt > bound:

@@ -76,6 +76,36 @@ def test_simulate_refuses_unstable_step():
         assert float(cfc_jax.simulate(q, "reduced", t_final=0.01, dt="auto").t[1]) < b
 
 
+@pytest.mark.parametrize("model, integrator, sampled", [("reduced", "rk4", False), ("full", "rk4", False),
+                                                        ("full", "euler", True), ("reduced", "euler", False)])
+def test_stability_bounds_found_together_equal_one_by_one(model, integrator, sampled):
+    """``max_stable_dts`` (the sweep's step check: one bisection for all its combinations)
+    gives every parameter set the bound ``max_stable_dt`` gives it alone, bit for bit,
+    whatever the number of modes of each (a stiffness underestimate adds some to the reduced
+    model's); and each bound is the largest stable step: every stable mode has ``|R| <= 1``
+    at it, the limiting mode ``|R| > 1`` just above it."""
+    from cfc_jax._integrators import amplification
+
+    rng = np.random.default_rng(3)
+    ps = [cfc_jax.paper_params().replace(
+        k_k=rng.uniform(1e3, 5e4), k_c=rng.uniform(50.0, 2000.0), k_e=rng.uniform(1e6, 5e7),
+        k_FV=rng.uniform(1e-4, 0.05), k_e_error=rng.uniform(-0.3, 0.3), w_f=rng.uniform(100.0, 5000.0),
+        k_FP=rng.uniform(0.2, 3.0)) for _ in range(12)]
+    together = cfc_jax.max_stable_dts(ps, model, integrator, t_final=0.5, sampled=sampled)
+    assert together.shape == (12,)
+    counts = set()
+    for p, b in zip(ps, together):
+        alone, (lam, _) = cfc_jax.max_stable_dt(p, model, integrator, t_final=0.5, sampled=sampled)
+        assert alone == b
+        lams = np.array([m[0] for m in cfc_jax.modes(p, model, t_final=0.5, sampled=sampled)])
+        counts.add(len(lams))
+        stable = lams[lams.real <= 1e-9]
+        assert np.all(np.abs(amplification(integrator, stable * b)) <= 1.0 + 1e-12)
+        assert abs(amplification(integrator, lam * b * (1 + 1e-9))) > 1.0 + 1e-12
+    if model == "reduced" and integrator == "rk4":
+        assert len(counts) > 1  # lists of several lengths were padded together
+
+
 def test_bad_call_arguments():
     p = cfc_jax.paper_params()
     with pytest.raises(ValueError, match="model must be one of"):

@@ -245,6 +245,15 @@ def _check(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"Params.{name} [{unit}] must be > -1 (a relative error; -1 would make the estimate 0), got {arr}.")
 
 
+def check_values(p: Params, name: str, values) -> None:
+    """Raise what ``p.replace(**{name: values})`` raises for bad values, without building the
+    copy (whose ~40 fields each become a device array: ~4 ms a call). ``values``: a float
+    NumPy array that broadcasts against ``p``'s fields."""
+    _check(name, values)
+    if name in ("a1", "a2", "a3"):
+        _check_joint(dataclasses.replace(p, **{name: values}))
+
+
 def _check_joint(p: Params) -> None:
     a1, a2, a3 = p.a1, p.a2, p.a3
     if all(_is_concrete(v) for v in (a1, a2, a3)):

@@ -30,7 +30,7 @@ from ._compile import compiler_options
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._io import Progress, check_folder, code_version, write_json, write_npz
-from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, suggest
+from ._params import ARRAY_FIELDS, UNITS, Params, _unflatten, check_choice, check_values, suggest
 from ._rollout import (
     MAX_STEPS,
     SETTLED_WINDOW,
@@ -381,7 +381,7 @@ def _grid_axes(params: Params, grid: dict) -> dict:
         v = np.asarray(values, dtype=float)
         if v.ndim != 1 or v.size == 0:
             raise ValueError(f"grid axis {name!r} must be a non-empty 1-D array, got shape {v.shape}.")
-        params.replace(**{name: v})  # validates every value, naming the field
+        check_values(params, name, v)  # every value, as params.replace would, naming the field
         axes[name] = v
     return axes
 

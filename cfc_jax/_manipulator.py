@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import ARRAY_FIELDS, GRAVITY, Params
+from ._params import GRAVITY, Params, with_fields
 from ._sincos import quadrant, reduced_kernels, sincos
 
 
@@ -75,13 +75,7 @@ def _trig_isolated_jvp(primals, tangents):
     return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
 
 
-def _with(p: Params, **fields) -> Params:
-    # a copy with some leaves changed, without the constructor's checks (traced values)
-    q = object.__new__(Params)
-    for k in ARRAY_FIELDS:
-        object.__setattr__(q, k, fields.get(k, getattr(p, k)))
-    object.__setattr__(q, "profile", p.profile)
-    return q
+_with = with_fields  # a copy with some leaves changed, without the constructor's checks (traced values)
 
 
 def plant_arm(p: Params) -> Params:

@@ -37,7 +37,7 @@ import optax
 from . import _compile, _sampled
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
-from ._params import ARRAY_FIELDS, Params, check_choice, suggest
+from ._params import ARRAY_FIELDS, Params, check_choice, suggest, with_fields
 from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint, seconds, simulate
 from ._stability import max_stable_dts
 
@@ -561,7 +561,11 @@ def optimize_gains(
     if key_impl is not None:
         board = board + (("key_impl", key_impl),)
     n_scen = _n_scenarios(scenarios)
-    scen_params = [params.replace(**{k: float(v[i]) for k, v in scenarios.items()}) for i in range(n_scen)]
+    if scenarios:
+        params.replace(**scenarios)  # every scenario at once: the joint checks (a1 a3 > a2^2) too
+    f64 = jnp.result_type(float)
+    scen_params = [with_fields(params, **{k: jnp.asarray(float(v[i]), dtype=f64) for k, v in scenarios.items()})
+                   for i in range(n_scen)]
     one_key = None if key_data is None else jax.random.wrap_key_data(jnp.asarray(key_data[0]), impl=key_impl)
     for q in scen_params:  # each scenario's noise too (a sigma may vary by scenario)
         _sampled.plan(q, model, dt, t_final, control_period, sensor_period, delay, one_key)
@@ -573,13 +577,19 @@ def optimize_gains(
         scenarios["_key"] = np.tile(key_data, (n_scen, 1))
         n_scen *= n_k
 
+    def bounds_at(gvals, idx):
+        # the stability bound of scenarios idx at gains gvals: one bisection for all of them
+        # (max_stable_dts), on copies without the constructor's checks (the gains are exp of the
+        # iterate: positive; a non-finite one is refused by replace, as it always was)
+        if not np.all(np.isfinite(np.asarray(gvals, dtype=float))):
+            scen_params[0].replace(**dict(zip(gains, (float(v) for v in gvals))))
+        new = {g: jnp.asarray(float(v), dtype=jnp.result_type(float)) for g, v in zip(gains, gvals)}
+        return max_stable_dts([with_fields(scen_params[i], **new) for i in idx], model, "rk4", t_final, sampled)
+
     def check_stable(gvals, skip=()) -> str | None:
-        new = dict(zip(gains, (float(v) for v in gvals)))
         idx = [i for i in range(len(scen_params)) if i not in skip]
-        # one bisection for all scenarios (max_stable_dts), the first one beyond its bound reported
-        bounds = max_stable_dts([scen_params[i].replace(**new) for i in idx], model, "rk4", t_final, sampled)
-        for i, bound in zip(idx, bounds):
-            if dt > bound:
+        for i, bound in zip(idx, bounds_at(gvals, idx)):
+            if dt > bound:  # the first scenario beyond its bound
                 where = f" in scenario {i}" if scenarios else ""
                 gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))
                 return f"dt={dt:g} s exceeds the stability bound {bound:.4g} s at {gs}{where}"
@@ -587,7 +597,7 @@ def optimize_gains(
 
     # Scenarios whose step is already beyond the stability bound at the start cannot be
     # trusted (they diverge, or oscillate without diverging): they are set aside.
-    unstable0 = [i for i in range(n_scen) if check_stable(g0, skip=[j for j in range(n_scen) if j != i])]
+    unstable0 = [i for i, bound in enumerate(bounds_at(g0, range(n_scen))) if dt > bound]
     if len(unstable0) == n_scen:
         raise ValueError(f"at the start gains {check_stable(g0)}; give a smaller dt (or dt='auto').")
     if unstable0:

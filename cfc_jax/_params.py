@@ -245,6 +245,17 @@ def _check(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"Params.{name} [{unit}] must be > -1 (a relative error; -1 would make the estimate 0), got {arr}.")
 
 
+def with_fields(p: Params, **fields) -> Params:
+    """A copy of ``p`` with ``fields`` changed, without the constructor's checks: for values
+    known valid or traced (``replace`` turns each of ~40 fields into a device array, ~4 ms a
+    call, which a check per optimizer step and scenario cannot afford)."""
+    q = object.__new__(Params)
+    for k in ARRAY_FIELDS:
+        object.__setattr__(q, k, fields.get(k, getattr(p, k)))
+    object.__setattr__(q, "profile", p.profile)
+    return q
+
+
 def check_values(p: Params, name: str, values) -> None:
     """Raise what ``p.replace(**{name: values})`` raises for bad values, without building the
     copy (whose ~40 fields each become a device array: ~4 ms a call). ``values``: a float

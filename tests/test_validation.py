@@ -106,6 +106,19 @@ def test_stability_bounds_found_together_equal_one_by_one(model, integrator, sam
         assert len(counts) > 1  # lists of several lengths were padded together
 
 
+def test_scenarios_valid_one_field_at_a_time_but_not_together_are_refused():
+    """Each scenario field is checked alone (naming it), and the scenarios together: a1 and a3
+    each acceptable, but a1 a3 <= a2^2 in one scenario, is refused before anything runs."""
+    p = cfc_jax.paper_params()
+    small = 0.9 * float(p.a2)
+    p.replace(a1=small), p.replace(a3=small)  # each alone is a valid arm
+    with pytest.raises(ValueError, match="a1 a3 > a2"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(), scenarios={"a1": [float(p.a1), small], "a3": [float(p.a3), small]},
+                               steps=1, t_final=0.05)
+    with pytest.raises(ValueError, match="Params.k_e must be finite"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(), scenarios={"k_e": [1e7, np.inf]}, steps=1, t_final=0.05)
+
+
 def test_bad_call_arguments():
     p = cfc_jax.paper_params()
     with pytest.raises(ValueError, match="model must be one of"):

@@ -766,6 +766,56 @@ class ParetoFront:
     wall_s: float
 
 
+_PARETO: dict = {}
+
+
+def _pareto_programs(key):
+    """``(optimizer, step, errors)`` of ``pareto_front``, built once per structure ``key``
+    ``(gains, model, t_final, dt, save_every, t_start, t_end, remat, forward)``: the
+    parameters and ratios are arguments, so a front for other parameter values or ratios
+    (of the same count) compiles nothing."""
+    if key in _PARETO:
+        return _PARETO[key]
+    gains, model, t_final, dt, save_every, t_start, t_end, remat, forward = key
+    opt = default_optimizer()
+
+    def run_one(log_g, params):
+        q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})
+        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
+                        checkpoint=remat)
+
+    def loss(log_g, ratio, params):
+        r = run_one(log_g, params)
+        return jnp.where(r.diverged, jnp.inf, tracking_cost(1.0, ratio, t_start=t_start, t_end=t_end)(r))
+
+    def loss_aux(log_g, ratio, params):
+        return loss(log_g, ratio, params), None
+
+    def step(x, state, ratio, params):
+        if forward:
+            (val, _), g = _forward_value_and_grad(loss_aux, x, ratio, params)
+            value_fn = lambda y: _forward_value(loss_aux, y, ratio, params)  # noqa: E731
+        else:
+            val, g = jax.value_and_grad(loss)(x, ratio, params)
+            value_fn = lambda y: loss(y, ratio, params)  # noqa: E731
+        with jax.numpy_dtype_promotion("standard"):
+            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
+        return optax.apply_updates(x, updates), state, val
+
+    def errors(log_g, params):
+        r = run_one(log_g, params)
+        m = r.t >= t_start
+        if t_end is not None:
+            m = m & (r.t <= t_end)
+        n = jnp.maximum(jnp.sum(m.astype(r.xi.dtype)), 1.0)
+        return (jnp.sqrt(jnp.sum(jnp.where(m, r.F_err**2, 0.0)) / n),
+                jnp.sqrt(jnp.sum(jnp.where(m, r.xi**2, 0.0)) / n))
+
+    _PARETO[key] = (opt, _compile.jit(jax.vmap(step, in_axes=(0, 0, 0, None))),
+                    _compile.jit(jax.vmap(errors, in_axes=(0, None))))
+    return _PARETO[key]
+
+
 def pareto_front(
     params: Params,
     ratios,
@@ -801,54 +851,18 @@ def pareto_front(
         raise ValueError(f"the cost window t in [{t_start:g}, {t_end if t_end is not None else t_final:g}] s holds no "
                          f"saved sample of the run (0 to {n_seg * save_every * dt:g} s).")
     ratios = jnp.asarray(r_np)
-    opt = default_optimizer()
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
-
     remat = reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
     forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
-
-    def run_one(log_g):
-        q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})
-        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                        checkpoint=remat)
-
-    def loss(log_g, ratio):
-        r = run_one(log_g)
-        return jnp.where(r.diverged, jnp.inf, tracking_cost(1.0, ratio, t_start=t_start, t_end=t_end)(r))
-
-    def loss_aux(log_g, ratio):
-        return loss(log_g, ratio), None
-
-    def step(x, state, ratio):
-        if forward:
-            (val, _), g = _forward_value_and_grad(loss_aux, x, ratio)
-            value_fn = lambda y: _forward_value(loss_aux, y, ratio)  # noqa: E731
-        else:
-            val, g = jax.value_and_grad(loss)(x, ratio)
-            value_fn = lambda y: loss(y, ratio)  # noqa: E731
-        with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
-        return optax.apply_updates(x, updates), state, val
-
-    batched = _compile.jit(jax.vmap(step))
+    opt, batched, errors = _pareto_programs((gains, model, t_final, dt, save_every, t_start, t_end, remat, forward))
     x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
     state = _strongly_typed(jax.vmap(opt.init)(x))
     t0 = time.perf_counter()
     hist = []
     for _ in range(int(steps)):
-        x, state, val = batched(x, state, ratios)
+        x, state, val = batched(x, state, ratios, params)
         hist.append(np.asarray(val))
-
-    def errors(log_g):
-        r = run_one(log_g)
-        m = r.t >= t_start
-        if t_end is not None:
-            m = m & (r.t <= t_end)
-        n = jnp.maximum(jnp.sum(m.astype(r.xi.dtype)), 1.0)
-        return (jnp.sqrt(jnp.sum(jnp.where(m, r.F_err**2, 0.0)) / n),
-                jnp.sqrt(jnp.sum(jnp.where(m, r.xi**2, 0.0)) / n))
-
-    F, X = _compile.jit(jax.vmap(errors))(x)
+    F, X = errors(x, params)
     return ParetoFront(
         ratios=np.asarray(ratios),
         gains={g: np.exp(np.asarray(x[:, i])) for i, g in enumerate(gains)},

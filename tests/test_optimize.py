@@ -96,6 +96,21 @@ def test_line_search_values_are_reused_only_at_the_new_iterate(name):
         assert got is None
 
 
+def test_a_pareto_front_for_other_values_compiles_nothing():
+    """The parameters and ratios are arguments of the front's programs: a second front with
+    other parameter values and ratios (as many) reuses both programs, and computes for them."""
+    from cfc_jax import _optimize
+
+    kw = dict(gains=("k_k",), t_start=0.05, t_final=0.1, dt=1e-3, steps=1)
+    before = set(_optimize._PARETO)
+    a = cfc_jax.pareto_front(_steady_case(1000.0, -0.005), [1e5, 1e6], **kw)
+    (key,) = set(_optimize._PARETO) - before
+    b = cfc_jax.pareto_front(_steady_case(2000.0, -0.004), [2e5, 3e6], **kw)
+    _, step, errors = _optimize._PARETO[key]
+    assert step._cache_size() == 1 and errors._cache_size() == 1
+    assert np.all(np.isfinite(b.F_err)) and not np.array_equal(a.F_err, b.F_err)
+
+
 @pytest.mark.slow
 def test_pareto_front_recovers_closed_form_optima():
     k_e, h = 1000.0, -0.005

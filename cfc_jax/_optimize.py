@@ -38,7 +38,17 @@ from . import _compile, _sampled
 from ._closed_loop import MODELS
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, check_choice, suggest, with_fields
-from ._rollout import Rollout, check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint, seconds, simulate
+from ._rollout import (
+    Rollout,
+    check_unbatched,
+    check_workspace,
+    plan_steps,
+    resolve_dt,
+    reverse_checkpoint,
+    seconds,
+    simulate,
+    warn_reduced_limits,
+)
 from ._stability import max_stable_dts
 
 AGGREGATES = ("mean", "worst", "cvar")
@@ -580,8 +590,9 @@ def optimize_gains(
     def bounds_at(gvals, idx):
         # the stability bound of scenarios idx at gains gvals: one bisection for all of them
         # (max_stable_dts), on copies without the constructor's checks (the gains are exp of the
-        # iterate: positive; a non-finite one is refused by replace, as it always was)
-        if not np.all(np.isfinite(np.asarray(gvals, dtype=float))):
+        # iterate; one that over- or underflowed goes through replace, which refuses it as before)
+        gv = np.asarray(gvals, dtype=float)
+        if not np.all(np.isfinite(gv) & (gv > 0)):  # (exp over- or underflowed)
             scen_params[0].replace(**dict(zip(gains, (float(v) for v in gvals))))
         new = {g: jnp.asarray(float(v), dtype=jnp.result_type(float)) for g, v in zip(gains, gvals)}
         return max_stable_dts([with_fields(scen_params[i], **new) for i in idx], model, "rk4", t_final, sampled)
@@ -851,6 +862,10 @@ def pareto_front(
         raise ValueError(f"the cost window t in [{t_start:g}, {t_end if t_end is not None else t_final:g}] s holds no "
                          f"saved sample of the run (0 to {n_seg * save_every * dt:g} s).")
     ratios = jnp.asarray(r_np)
+    # what simulate checks on concrete parameters, here, where they still are (inside the
+    # programs they are arguments): noise is refused, the reduced model's limits are warned of
+    _sampled.plan(params, model, dt, t_final)
+    warn_reduced_limits(params, model)
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
     remat = reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
     forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"

@@ -102,13 +102,15 @@ def test_a_pareto_front_for_other_values_compiles_nothing():
     from cfc_jax import _optimize
 
     kw = dict(gains=("k_k",), t_start=0.05, t_final=0.1, dt=1e-3, steps=1)
-    before = set(_optimize._PARETO)
     a = cfc_jax.pareto_front(_steady_case(1000.0, -0.005), [1e5, 1e6], **kw)
-    (key,) = set(_optimize._PARETO) - before
-    b = cfc_jax.pareto_front(_steady_case(2000.0, -0.004), [2e5, 3e6], **kw)
+    b = cfc_jax.pareto_front(_steady_case(2000.0, -0.004), [1e5, 1e6], **kw)
+    c = cfc_jax.pareto_front(_steady_case(1000.0, -0.005), [2e5, 3e6], **kw)
+    (key,) = [k for k in _optimize._PARETO if k[:3] == (("k_k",), "reduced", 0.1) and k[5] == 0.05]
     _, step, errors = _optimize._PARETO[key]
     assert step._cache_size() == 1 and errors._cache_size() == 1
+    # each call computed for its own parameters and its own ratios
     assert np.all(np.isfinite(b.F_err)) and not np.array_equal(a.F_err, b.F_err)
+    assert not np.array_equal(a.gains["k_k"], c.gains["k_k"])
 
 
 @pytest.mark.slow

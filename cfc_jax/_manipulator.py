@@ -75,9 +75,6 @@ def _trig_isolated_jvp(primals, tangents):
     return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
 
 
-_with = with_fields  # a copy with some leaves changed, without the constructor's checks (traced values)
-
-
 def plant_arm(p: Params) -> Params:
     """The arm the plant is: ``a1..a7`` with the ``payload`` [kg], a point mass at the tool.
 
@@ -85,14 +82,14 @@ def plant_arm(p: Params) -> Params:
     ``m l1^2``, ``m l1 l2 cos(q2 - q1)``, ``m l2^2`` to eq (65)'s ``M`` and
     ``m g (l1 cos q1, l2 cos q2)`` to eq (68)'s ``G``."""
     m = p.payload
-    return _with(p, a1=p.a1 + m * p.l1 * p.l1, a2=p.a2 + m * p.l1 * p.l2, a3=p.a3 + m * p.l2 * p.l2,
+    return with_fields(p, a1=p.a1 + m * p.l1 * p.l1, a2=p.a2 + m * p.l1 * p.l2, a3=p.a3 + m * p.l2 * p.l2,
                  a6=p.a6 + m * GRAVITY * p.l1, a7=p.a7 + m * GRAVITY * p.l2)
 
 
 def controller_arm(p: Params) -> Params:
     """The arm the controller believes in: ``a_i (1 + arm_error)`` for ``a1..a7``, no payload."""
     f = 1.0 + p.arm_error
-    return _with(p, **{k: getattr(p, k) * f for k in ("a1", "a2", "a3", "a4", "a5", "a6", "a7")})
+    return with_fields(p, **{k: getattr(p, k) * f for k in ("a1", "a2", "a3", "a4", "a5", "a6", "a7")})
 
 
 def forward_kinematics(p: Params, tr: Trig):

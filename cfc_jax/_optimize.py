@@ -594,7 +594,7 @@ def optimize_gains(
         gv = np.asarray(gvals, dtype=float)
         if not np.all(np.isfinite(gv) & (gv > 0)):  # (exp over- or underflowed)
             scen_params[0].replace(**dict(zip(gains, (float(v) for v in gvals))))
-        new = {g: jnp.asarray(float(v), dtype=jnp.result_type(float)) for g, v in zip(gains, gvals)}
+        new = {g: jnp.asarray(float(v), dtype=f64) for g, v in zip(gains, gvals)}
         return max_stable_dts([with_fields(scen_params[i], **new) for i in idx], model, "rk4", t_final, sampled)
 
     def check_stable(gvals, skip=()) -> str | None:

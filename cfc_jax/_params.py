@@ -256,13 +256,14 @@ def with_fields(p: Params, **fields) -> Params:
     return q
 
 
-def check_values(p: Params, name: str, values) -> None:
-    """Raise what ``p.replace(**{name: values})`` raises for bad values, without building the
-    copy (whose ~40 fields each become a device array: ~4 ms a call). ``values``: a float
-    NumPy array that broadcasts against ``p``'s fields."""
-    _check(name, values)
-    if name in ("a1", "a2", "a3"):
-        _check_joint(dataclasses.replace(p, **{name: values}))
+def check_values(p: Params, **fields) -> None:
+    """Raise what ``p.replace(**fields)`` raises for bad values, without building the copy
+    (whose ~40 fields each become a device array: ~4 ms a call). ``fields``: float NumPy
+    arrays that broadcast together and against ``p``'s fields."""
+    for name, values in fields.items():
+        _check(name, values)
+    if any(k in fields for k in ("a1", "a2", "a3")):
+        _check_joint(with_fields(p, **fields))
 
 
 def _check_joint(p: Params) -> None:

@@ -121,10 +121,9 @@ def _limits(mode_lists, integrator: str):
     0.21 s, most of a 4096-combination sweep's call. The lists are padded with zero modes,
     which any step keeps stable (``R(0) = 1``); each row takes the steps it took alone.
     """
-    rows = []
-    for ms in mode_lists:
-        # An unstable loop diverges at any step size; bound the step by the stable modes.
-        rows.append([m[0] for m in ms if m[0].real <= 1e-9] or [m[0] for m in ms])
+    # An unstable loop diverges at any step size; bound the step by the stable modes.
+    kept = [[i for i, m in enumerate(ms) if m[0].real <= 1e-9] or list(range(len(ms))) for ms in mode_lists]
+    rows = [[ms[i][0] for i in k] for ms, k in zip(mode_lists, kept)]
     lams = np.zeros((len(rows), max(len(r) for r in rows)), complex)
     pad = np.ones(lams.shape, bool)
     for i, r in enumerate(rows):
@@ -138,13 +137,8 @@ def _limits(mode_lists, integrator: str):
     # the limiting mode: the one that goes unstable just above the bound (padding never is)
     z = np.abs(amplification(integrator, lams * (hi * 1.0001)[:, None]))
     z[pad] = -np.inf
-    worst = np.argmax(z, axis=1)
-    # back to each list's own index (the stable modes were kept in order)
-    limiting = []
-    for ms, w in zip(mode_lists, worst):
-        kept = [i for i, m in enumerate(ms) if m[0].real <= 1e-9] or list(range(len(ms)))
-        limiting.append(kept[int(w)])
-    return lo, np.array(limiting)
+    # back to each list's own index
+    return lo, np.array([k[int(w)] for k, w in zip(kept, np.argmax(z, axis=1))])
 
 
 def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float = 10.0, sampled: bool = False):

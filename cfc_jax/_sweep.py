@@ -381,8 +381,11 @@ def _grid_axes(params: Params, grid: dict) -> dict:
         v = np.asarray(values, dtype=float)
         if v.ndim != 1 or v.size == 0:
             raise ValueError(f"grid axis {name!r} must be a non-empty 1-D array, got shape {v.shape}.")
-        check_values(params, name, v)  # every value, as params.replace would, naming the field
+        check_values(params, **{name: v})  # every value, as params.replace would, naming the field
         axes[name] = v
+    arm = [n for n in ("a1", "a2", "a3") if n in axes]
+    if len(arm) > 1:  # the inertia's joint rule (a1 a3 > a2^2) over every combination of its axes
+        check_values(params, **dict(zip(arm, np.meshgrid(*[axes[n] for n in arm], indexing="ij"))))
     return axes
 
 

@@ -108,7 +108,8 @@ def test_stability_bounds_found_together_equal_one_by_one(model, integrator, sam
 
 def test_scenarios_valid_one_field_at_a_time_but_not_together_are_refused():
     """Each scenario field is checked alone (naming it), and the scenarios together: a1 and a3
-    each acceptable, but a1 a3 <= a2^2 in one scenario, is refused before anything runs."""
+    each acceptable, but a1 a3 <= a2^2 in one scenario, is refused before anything runs; so is
+    such a combination of a sweep's axes."""
     p = cfc_jax.paper_params()
     small = 0.9 * float(p.a2)
     p.replace(a1=small), p.replace(a3=small)  # each alone is a valid arm
@@ -117,6 +118,9 @@ def test_scenarios_valid_one_field_at_a_time_but_not_together_are_refused():
                                steps=1, t_final=0.05)
     with pytest.raises(ValueError, match="Params.k_e must be finite"):
         cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(), scenarios={"k_e": [1e7, np.inf]}, steps=1, t_final=0.05)
+    # a sweep's grid: every combination of the arm's axes, not each axis alone
+    with pytest.raises(ValueError, match="a1 a3 > a2"):
+        cfc_jax.sweep(p, {"a1": [float(p.a1), small], "a3": [float(p.a3), small]}, model="full", t_final=0.05)
 
 
 def test_bad_call_arguments():

@@ -6,7 +6,10 @@ state after one step of size ``dt``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
+from jax.custom_derivatives import SymbolicZero
 
 _tm = jax.tree_util.tree_map
 
@@ -134,6 +137,132 @@ def _pairs(x):
         return jax.tree_util.tree_unflatten(treedef, v)
 
     return pack, unpack
+
+
+@jax.tree_util.register_static
+class _Perturbed:
+    """Which inputs of ``rk4_adjoint`` carry a derivative (static, kept with its residuals)."""
+
+    def __init__(self, params, t, dt):
+        self.params, self.t, self.dt = tuple(params), bool(t), bool(dt)
+
+    def _key(self):
+        return self.params, self.t, self.dt
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, _Perturbed) and other._key() == self._key()
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def rk4_adjoint(f, p, t, x, dt):
+    r"""``rk4`` of ``x' = f(p, t, x)`` (stages scanned, paired where ``pairs_pay``), whose
+    reverse-mode derivative is written out here instead of derived by JAX.
+
+    The backward pass of one step recomputes the stage inputs ``y_1 = x``,
+    ``y_{i+1} = x + a_{i+1} dt k_i`` from three evaluations of ``f`` (JAX's transpose of the
+    stage scan re-runs all four: the fourth stage's ``k_4`` is needed by no stage input), then
+    transposes the stages last to first, each by ``jax.vjp`` of ``f`` at its input:
+
+    .. math::
+        \bar k_i = b_i\,dt\,\bar x' + a_{i+1}\,dt\,\bar y_{i+1},\qquad
+        (\bar p, \bar t, \bar y_i) \mathrel{+}= f'(y_i)^T \bar k_i,\qquad \bar x = \bar x' + \sum_i \bar y_i
+
+    with ``a = (0, 1/2, 1/2, 1)`` and ``b = (1, 2, 2, 1) / 6``. The cotangents of ``t`` and
+    ``dt`` are computed only where they are needed (``symbolic_zeros``), those of ``p`` only
+    for the fields that carry a derivative. Full model, B 256, 2000 steps, f64: reverse mode
+    0.36 -> 0.29 s against a 0.074 s rollout (BENCHMARKS.md, eleventh session). The same
+    values as JAX's derivative of ``rk4`` to round-off.
+
+    Reverse mode only: forward mode (``jax.jvp``, ``jax.jacfwd``) is refused by JAX for a
+    ``custom_vjp``; use ``rk4`` there (``simulate(checkpoint="none")``).
+    """
+    return rk4(lambda tt, y: f(p, tt, y), t, x, dt, **staged(True))
+
+
+def _adjoint_fwd(f, p, t, x, dt):
+    value = lambda tree: jax.tree_util.tree_map(lambda v: v.value, tree)  # noqa: E731
+    pert = _Perturbed([v.perturbed for v in jax.tree_util.tree_leaves(p)], t.perturbed, dt.perturbed)
+    p, t, x, dt = value(p), t.value, value(x), dt.value
+    return rk4_adjoint(f, p, t, x, dt), (p, t, x, dt, pert)
+
+
+def _adjoint_bwd(f, res, g):
+    p, t, x, dt, pert = res
+    dtype = jax.numpy.result_type(dt)
+    g = _tm(lambda gi, xi: jax.numpy.zeros_like(xi) if isinstance(gi, SymbolicZero) else gi, g, x,
+            is_leaf=lambda v: isinstance(v, SymbolicZero))
+    pack, unpack = _pairs(x) if pairs_pay() else (_same, _same)
+    paired = pack is not _same
+    # A cotangent is paired with a tangent as Re(c v): the real pair (a, b) of a packed tangent
+    # a + i b has the cotangent a - i b, so cotangents are packed conjugated.
+    conj = (lambda zs: tuple(jax.numpy.conj(z) for z in zs)) if paired else _same
+
+    def scale(s, z):  # s z for a real s, as the real arithmetic of the unpacked leaves
+        return jax.lax.complex(s * jax.numpy.real(z), s * jax.numpy.imag(z)) if paired else s * z
+
+    def once(z, h):
+        # divided by a run-time one: XLA's CPU fusion does not duplicate a division into its
+        # consumers, so the stage input's cotangent is computed once and read by the two
+        # carries it feeds (see ``_cotangent_once``)
+        one = 1.0 + 0.0 * h
+        return z / (jax.lax.complex(one, 0.0 * h) if paired else one)
+
+    def recompute(kp, node):
+        h = node * dt
+        y = _axpy(h, unpack(kp), x)
+        return pack(f(p, t + h, y)), (pack(y), kp)
+
+    # the stage inputs from three evaluations (the same arithmetic as ``rk4``'s stage scan)
+    k3, (ys, ks_before) = jax.lax.scan(recompute, pack(_tm(jax.numpy.zeros_like, x)),
+                                       jax.numpy.array([0.0, 0.5, 0.5], dtype))
+    cat = lambda a, b: jax.numpy.concatenate([a, b[None]])  # noqa: E731
+    ys = _tm(cat, ys, pack(_axpy(dt, unpack(k3), x)))
+    ks_before = _tm(cat, ks_before, k3)
+    nodes = jax.numpy.array([0.0, 0.5, 0.5, 1.0], dtype)
+    weights = jax.numpy.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+
+    leaves, treedef = jax.tree_util.tree_flatten(p)
+    want = [i for i, w in enumerate(pert.params) if w]
+
+    def f_packed(sel, tt, yp):
+        q = list(leaves)
+        for i, v in zip(want, sel):
+            q[i] = v
+        return pack(f(jax.tree_util.tree_unflatten(treedef, q), tt, unpack(yp)))
+
+    gc = conj(pack(g))
+
+    def dot(a, b):
+        return sum(jax.numpy.sum(u * v) for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+    def transpose(carry, stage):
+        ct_k_next, ct_x, ct_p, ct_t, ct_dt = carry
+        yp, kp_before, node, w = stage
+        h = node * dt
+        ct_k = _tm(lambda gi, ci: scale(w * dt, gi) + ci, gc, ct_k_next)
+        kp, vjp = jax.vjp(f_packed, [leaves[i] for i in want], t + h, yp)
+        ct_sel, ct_tt, ct_y = vjp(ct_k)
+        ct_y = _tm(lambda z: once(z, h), ct_y)
+        ct_x = _tm(jax.numpy.add, ct_x, ct_y)
+        ct_p = [a + b for a, b in zip(ct_p, ct_sel)]
+        if pert.dt:  # t + h, y = x + h k_before and x' = x + dt sum(b k)
+            ct_dt = ct_dt + node * (ct_tt + dot(unpack(conj(ct_y)), unpack(kp_before))) + w * dot(g, unpack(kp))
+        return (_tm(lambda z: scale(h, z), ct_y), ct_x, ct_p, ct_t + ct_tt, ct_dt), None
+
+    zero = jax.numpy.zeros((), dtype)
+    init = (_tm(jax.numpy.zeros_like, gc), gc, [jax.numpy.zeros_like(leaves[i]) for i in want], zero, zero)
+    (_, ct_x, ct_p, ct_t, ct_dt), _ = jax.lax.scan(transpose, init, (ys, ks_before, nodes, weights), reverse=True)
+    ct_leaves = [None] * len(leaves)
+    for i, v in zip(want, ct_p):
+        ct_leaves[i] = v
+    return (jax.tree_util.tree_unflatten(treedef, ct_leaves), ct_t.astype(jax.numpy.result_type(t)) if pert.t else None,
+            unpack(conj(ct_x)), ct_dt if pert.dt else None)
+
+
+rk4_adjoint.defvjp(_adjoint_fwd, _adjoint_bwd, symbolic_zeros=True)
 
 
 def euler(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _closed_loop, _compile, _sampled
-from ._integrators import INTEGRATORS, staged
+from ._integrators import INTEGRATORS, rk4_adjoint, staged
 from ._io import CfcWarning
 from ._params import ARRAY_FIELDS, Params, _is_concrete, check_choice
 from ._stability import max_stable_dt
@@ -119,6 +119,14 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
                 lambda t, x: _sampled.signals(p, t, x))
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
+    signals = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
+    if remat and integrator == "rk4" and _closed_loop.SCAN_STAGES[model]:
+        # the step's reverse mode written out (``rk4_adjoint``): one state kept per step, the
+        # stage inputs recomputed from three evaluations, each stage transposed once
+        def own(i, t, x):
+            return rk4_adjoint(_derivative(rhs), p, t, x, dt)
+        own.stores_state = True
+        return _closed_loop.initial_state(p, model), own, signals
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
     how = staged(_closed_loop.SCAN_STAGES[model])
     policy = (_closed_loop.PAIRED_REMAT_POLICY if how["pair_stages"] else _closed_loop.REMAT_POLICY)[model]
@@ -128,7 +136,14 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
     def advance(i, t, x):
         return step(f, t, x, dt, **how)
 
-    return _closed_loop.initial_state(p, model), advance, lambda t, x: rhs(p, t, x)[1]
+    return _closed_loop.initial_state(p, model), advance, signals
+
+
+@functools.cache
+def _derivative(rhs):
+    """``(p, t, x) -> x'`` of a model (one function object per model: ``rk4_adjoint`` takes it
+    as a static argument)."""
+    return lambda p, t, x: rhs(p, t, x)[0]
 
 
 def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int,
@@ -152,7 +167,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     x0, advance, _ = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
                             key=key, remat=checkpoint != "none")
 
-    if checkpoint != "none":
+    if checkpoint != "none" and not getattr(advance, "stores_state", False):
         # Also per step: the backward pass of a segment then keeps one state per step and
         # recomputes each step's intermediates just before transposing it, instead of
         # stacking every intermediate of the segment (full model, B 256, 2000 steps, f64:

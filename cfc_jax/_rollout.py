@@ -4,7 +4,8 @@
 ``jax.grad`` through it both work. The scan is nested (outer: saved samples, inner:
 ``save_every`` steps). By default the outer body is wrapped in ``jax.checkpoint``, so reverse
 mode stores one state per saved sample and recomputes the steps in between;
-``checkpoint="steps"`` stores one state per step instead (``CHECKPOINTS``).
+``checkpoint="steps"`` stores one state per step instead (``CHECKPOINTS``; for the full model
+with its own reverse-mode step, ``rk4_adjoint``).
 """
 
 from __future__ import annotations
@@ -108,19 +109,21 @@ def start_flags(p: Params, sampling, dtype):
 
 
 def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=None, key=None,
-           remat: bool = False):
+           remat: bool = False, adjoint: bool = False):
     """``(x0, advance(i, t, x) -> x, signals(t, x) -> dict)`` of one run: the continuous closed
     loop (``sampling=None``) or the sampled controller (``cfc_jax._sampled``, with ``counts``).
     ``remat``: checkpoint each right-hand side evaluation with the model's
     ``_closed_loop.PAIRED_REMAT_POLICY`` where RK4's stages are paired, its ``REMAT_POLICY``
-    elsewhere (reverse mode only; no effect on values)."""
+    elsewhere (reverse mode only; no effect on values). ``adjoint``: where RK4 scans its stages
+    (the full model), steps whose reverse mode is written out (``rk4_adjoint``: one state
+    kept per step; reverse mode only, forward mode through it is refused by JAX)."""
     if sampling is not None:
         return (_sampled.initial(p, sampling), _sampled.stepper(p, sampling, counts, dt, integrator, key),
                 lambda t, x: _sampled.signals(p, t, x))
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     signals = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
-    if remat and integrator == "rk4" and _closed_loop.SCAN_STAGES[model]:
+    if adjoint and integrator == "rk4" and _closed_loop.SCAN_STAGES[model]:
         # the step's reverse mode written out (``rk4_adjoint``): one state kept per step, the
         # stage inputs recomputed from three evaluations, each stage transposed once
         def own(i, t, x):
@@ -165,7 +168,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     dt = jnp.asarray(dt, dtype)
     check_choice("checkpoint", checkpoint, CHECKPOINTS)
     x0, advance, _ = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
-                            key=key, remat=checkpoint != "none")
+                            key=key, remat=checkpoint != "none", adjoint=checkpoint == "steps")
 
     if checkpoint != "none" and not getattr(advance, "stores_state", False):
         # Also per step: the backward pass of a segment then keeps one state per step and
@@ -476,7 +479,13 @@ def simulate(
         1.05-1.45x faster reverse mode than the default (full model, f64, B 256-1024, 2000
         steps, four runs, BENCHMARKS.md seventh session), memory growing with the steps
         (about 50 B per sample and step in f64 for the full model). ``optimize_gains`` and
-        ``pareto_front`` take it where it fits in memory (``reverse_checkpoint``).
+        ``pareto_front`` take it where it fits in memory (``reverse_checkpoint``). For the
+        full model's continuous RK4 the step's reverse mode is written out
+        (``cfc_jax._integrators.rk4_adjoint``: 1.15-1.25x faster again, BENCHMARKS.md eleventh
+        session), which makes it reverse mode only: JAX refuses forward mode (``jax.jvp``,
+        ``jax.jacfwd``) through ``"steps"`` ("can't apply forward-mode autodiff (jvp) to a
+        custom_vjp function"); forward mode goes through the default, which stores nothing
+        in forward mode anyway.
         ``False`` or ``"none"``: every intermediate of every step (for tests; memory-bound).
       control_period: [s] the full model's controller as it runs on a board
         (``cfc_jax._sampled``): the control is computed every ``control_period`` from the

@@ -138,3 +138,61 @@ def test_paired_stages_refuse_a_derivative_unlike_the_state():
     for f in bad:
         with pytest.raises(TypeError, match="structure, shapes and dtypes of x"):
             rk4(f, 0.0, (v, 2 * v, 3 * v, 4 * v), 0.01, scan_stages=True, pair_stages=True)
+
+
+@pytest.mark.parametrize("n_leaves", [4, 3])  # paired in complex numbers, and not (an odd count)
+def test_written_out_adjoint_equals_jaxs_derivative_of_rk4(n_leaves):
+    # rk4_adjoint's backward pass (three recomputed stages, each stage transposed by jax.vjp,
+    # cotangents of t and dt only where asked for, of the parameters only for the leaves that
+    # carry a derivative) against JAX's own derivative of the same steps, under vmap with
+    # a batched and an unbatched parameter; the forward values are rk4's, bit for bit
+    import jax
+    import jax.numpy as jnp
+
+    from cfc_jax._integrators import rk4, rk4_adjoint
+
+    def f(p, t, x):
+        out = [x[1] * p["w"] + jnp.cos(t * p["c"]), -jnp.sin(x[0]) - p["d"] * x[1] * x[-1]]
+        out += [x[0] * x[-1] - p["c"] * x[2] + jnp.tanh(x[1]) * t for _ in range(n_leaves - 2)]
+        out[-1] = out[-1] - 0.3 * x[-1] ** 3
+        return tuple(out)
+
+    def run(own, p, x0, t0, dt):
+        def step(x, i):
+            t = t0 + i * dt
+            y = rk4_adjoint(f, p, t, x, dt) if own else rk4(lambda tt, z: f(p, tt, z), t, x, dt, scan_stages=True,
+                                                                  pair_stages=True)
+            return y, y[0]
+        x, ys = jax.lax.scan(step, x0, jnp.arange(40.0))
+        return sum(jnp.sum(v**2) for v in x) + jnp.sum(jnp.sin(ys))
+
+    def loss(own, w, d, x0, t0, dt):
+        # w batched, d and c shared; c carries no derivative
+        return jnp.sum(jax.vmap(lambda wi, xi: run(own, {"w": wi, "c": jnp.asarray(0.7), "d": d}, xi, t0, dt))(w, x0))
+
+    w = jnp.linspace(0.5, 1.5, 3)
+    x0 = tuple(jnp.stack([jnp.linspace(-1.0, 1.0, 5) * (k + 1) * (b + 1) / 4 for b in range(3)]) for k in range(n_leaves))
+    args = (w, jnp.asarray(0.2), x0, jnp.asarray(0.1), jnp.asarray(0.02))
+    v_own, v_jax = (jax.jit(lambda *a, o=o: loss(o, *a))(*args) for o in (True, False))
+    assert np.asarray(v_own).tobytes() == np.asarray(v_jax).tobytes()
+    for argnums in [(0, 1, 2, 3, 4), (0, 2)]:
+        g_own, g_jax = (jax.jit(jax.grad(lambda *a, o=o: loss(o, *a), argnums=argnums))(*args) for o in (True, False))
+        for a, b in zip(jax.tree_util.tree_leaves(g_own), jax.tree_util.tree_leaves(g_jax)):
+            assert np.all(np.asarray(b) != 0)
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+
+
+def test_written_out_adjoint_refuses_forward_mode():
+    # a custom_vjp: JAX refuses forward mode through it (documented at simulate's checkpoint)
+    import jax
+    import jax.numpy as jnp
+
+    p = cfc_jax.paper_params()
+
+    def cost(k_c, checkpoint):
+        return jnp.sum(cfc_jax.simulate(p.replace(k_c=k_c), "full", t_final=2e-3, checkpoint=checkpoint,
+                                        check_stability=False).F_err)
+
+    with pytest.raises(TypeError, match="forward-mode"):
+        jax.jacfwd(lambda k: cost(k, "steps"))(100.0)
+    assert np.isfinite(jax.jacfwd(lambda k: cost(k, True))(100.0))

@@ -82,19 +82,23 @@ def test_grad_finite_with_exact_model_across_contact_loss(model):
     assert np.asarray(r.in_contact).any() and not np.asarray(r.in_contact)[-1]
 
     def loss(theta, checkpoint=True):
-        q = p.replace(k_k=theta[0], k_c=theta[1])
+        # the full model also in its mismatch fields (the controller's arm, the payload)
+        mismatch = dict(arm_error=theta[2], payload=theta[3]) if model == "full" else {}
+        q = p.replace(k_k=theta[0], k_c=theta[1], **mismatch)
         return _cost(cfc_jax.simulate(q, model, t_final=0.6, dt=cfc_jax.DEFAULT_DT[model], save_every=10,
                                       checkpoint=checkpoint))
 
-    g = jax.jit(jax.grad(loss))(jnp.array([500.0, 100.0]))
-    assert np.all(np.isfinite(g)) and np.any(g != 0)
-    # one state per step stored (no segment recomputed) gives the same derivative
-    g_steps = jax.jit(jax.grad(lambda th: loss(th, checkpoint="steps")))(jnp.array([500.0, 100.0]))
+    theta = jnp.array([500.0, 100.0, 0.05, 0.2])
+    g = jax.jit(jax.grad(loss))(theta)
+    assert np.all(np.isfinite(g)) and np.all(g[: 4 if model == "full" else 2] != 0)
+    # one state per step stored (no segment recomputed; for the full model the step's own
+    # adjoint, rk4_adjoint) gives the same derivative
+    g_steps = jax.jit(jax.grad(lambda th: loss(th, checkpoint="steps")))(theta)
     np.testing.assert_allclose(g_steps, g, rtol=1e-10)
     if model == "full":
         # what the checkpoints recompute (segments, steps, each evaluation) is what an
         # unchecked backward pass would have stored
-        g_stored = jax.jit(jax.grad(lambda th: loss(th, checkpoint=False)))(jnp.array([500.0, 100.0]))
+        g_stored = jax.jit(jax.grad(lambda th: loss(th, checkpoint=False)))(theta)
         np.testing.assert_allclose(g, g_stored, rtol=1e-10)
 
 

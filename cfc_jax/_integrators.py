@@ -163,7 +163,7 @@ def rk4_adjoint(f, p, t, x, dt):
 
     The backward pass of one step recomputes the stage inputs ``y_1 = x``,
     ``y_{i+1} = x + a_{i+1} dt k_i`` from three evaluations of ``f`` (JAX's transpose of the
-    stage scan re-runs all four: the fourth stage's ``k_4`` is needed by no stage input), then
+    checkpointed stage scan re-runs all four stages: ``k_4`` is needed by no stage input), then
     transposes the stages last to first, each by ``jax.vjp`` of ``f`` at its input:
 
     .. math::
@@ -172,12 +172,13 @@ def rk4_adjoint(f, p, t, x, dt):
 
     with ``a = (0, 1/2, 1/2, 1)`` and ``b = (1, 2, 2, 1) / 6``. The cotangents of ``t`` and
     ``dt`` are computed only where they are needed (``symbolic_zeros``), those of ``p`` only
-    for the fields that carry a derivative. Full model, B 256, 2000 steps, f64: reverse mode
-    0.36 -> 0.29 s against a 0.074 s rollout (BENCHMARKS.md, eleventh session). The same
-    values as JAX's derivative of ``rk4`` to round-off.
+    for the fields that carry a derivative. Full model, B 256, 2000 steps, f64, raced in one
+    process against JAX's derivative of the same checkpointed step: 1.06-1.25x faster (reverse
+    mode 4.1-4.9x -> 3.9-4.2x a forward rollout; BENCHMARKS.md, eleventh session). The same
+    values as JAX's derivative of ``rk4`` to round-off (``tests/test_integrators.py``).
 
     Reverse mode only: forward mode (``jax.jvp``, ``jax.jacfwd``) is refused by JAX for a
-    ``custom_vjp``; use ``rk4`` there (``simulate(checkpoint="none")``).
+    ``custom_vjp``; use ``rk4`` there (``simulate``'s default ``checkpoint``).
     """
     return rk4(lambda tt, y: f(p, tt, y), t, x, dt, **staged(True))
 

@@ -481,7 +481,7 @@ def simulate(
         (about 50 B per sample and step in f64 for the full model). ``optimize_gains`` and
         ``pareto_front`` take it where it fits in memory (``reverse_checkpoint``). For the
         full model's continuous RK4 the step's reverse mode is written out
-        (``cfc_jax._integrators.rk4_adjoint``: 1.15-1.25x faster again, BENCHMARKS.md eleventh
+        (``cfc_jax._integrators.rk4_adjoint``: 1.06-1.25x faster again, BENCHMARKS.md eleventh
         session), which makes it reverse mode only: JAX refuses forward mode (``jax.jvp``,
         ``jax.jacfwd``) through ``"steps"`` ("can't apply forward-mode autodiff (jvp) to a
         custom_vjp function"); forward mode goes through the default, which stores nothing

@@ -293,9 +293,25 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     return dx, plant_signals(p, t, tr, x, torques(p, tr, m, terms), phys)
 
 
+def full_trig(p: Params, t, x: FullState) -> man.Trig:
+    """The trigonometry ``full`` evaluates at ``(t, x)`` (``FULL_PARTS``)."""
+    return man.trig_isolated(x.q1, x.q2, t)
+
+
+def full_given_trig(p: Params, t, x: FullState, tr: man.Trig):
+    """``full(p, t, x)[0]`` from its trigonometry ``tr = full_trig(p, t, x)``, computed before;
+    the same values and derivatives (``trig_given``)."""
+    return full(p, t, x, trig=lambda q1, q2, _: man.trig_given(q1, q2, tr))[0]
+
+
 MODELS = {"reduced": reduced, "full": full}
 # The signals from a state and its derivative, where a model has them apart (``reduced_signals``).
 SIGNALS = {"reduced": reduced_signals}
+# A model's derivative in two parts, ``(pre(p, t, x) -> aux, post(p, t, x, aux) -> x')``, for
+# ``rk4_adjoint``: each stage's transpose takes ``aux`` from the stage's recomputation instead
+# of evaluating it again (the full model's trigonometry: the transposed stage 1323 -> 1063
+# operations; reverse mode 1.01-1.02x faster, BENCHMARKS.md eleventh session).
+PARTS = {"full": (full_trig, full_given_trig)}
 # What reverse mode keeps of each right-hand side evaluation (``jax.checkpoint`` policies;
 # None: no checkpoint around it). The full model keeps its trigonometry and recomputes the
 # rest when it transposes a stage: the stage scan then stacks six residuals per stage

@@ -156,8 +156,8 @@ class _Perturbed:
         return isinstance(other, _Perturbed) and other._key() == self._key()
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def rk4_adjoint(f, p, t, x, dt):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def rk4_adjoint(f, parts, p, t, x, dt):
     r"""``rk4`` of ``x' = f(p, t, x)`` (stages scanned, paired where ``pairs_pay``), whose
     reverse-mode derivative is written out here instead of derived by JAX.
 
@@ -183,14 +183,14 @@ def rk4_adjoint(f, p, t, x, dt):
     return rk4(lambda tt, y: f(p, tt, y), t, x, dt, **staged(True))
 
 
-def _adjoint_fwd(f, p, t, x, dt):
+def _adjoint_fwd(f, parts, p, t, x, dt):
     value = lambda tree: jax.tree_util.tree_map(lambda v: v.value, tree)  # noqa: E731
     pert = _Perturbed([v.perturbed for v in jax.tree_util.tree_leaves(p)], t.perturbed, dt.perturbed)
     p, t, x, dt = value(p), t.value, value(x), dt.value
-    return rk4_adjoint(f, p, t, x, dt), (p, t, x, dt, pert)
+    return rk4_adjoint(f, parts, p, t, x, dt), (p, t, x, dt, pert)
 
 
-def _adjoint_bwd(f, res, g):
+def _adjoint_bwd(f, parts, res, g):
     p, t, x, dt, pert = res
     dtype = jax.numpy.result_type(dt)
     g = _tm(lambda gi, xi: jax.numpy.zeros_like(xi) if isinstance(gi, SymbolicZero) else gi, g, x,
@@ -211,28 +211,39 @@ def _adjoint_bwd(f, res, g):
         one = 1.0 + 0.0 * h
         return z / (jax.lax.complex(one, 0.0 * h) if paired else one)
 
+    pre, post = parts if parts is not None else (lambda p, t, y: (), lambda p, t, y, aux: f(p, t, y))
+
     def recompute(kp, node):
         h = node * dt
         y = _axpy(h, unpack(kp), x)
-        return pack(f(p, t + h, y)), (pack(y), kp)
+        aux = pre(p, t + h, y)
+        return pack(post(p, t + h, y, aux)), (pack(y), kp, aux)
 
     # the stage inputs from three evaluations (the same arithmetic as ``rk4``'s stage scan)
-    k3, (ys, ks_before) = jax.lax.scan(recompute, pack(_tm(jax.numpy.zeros_like, x)),
-                                       jax.numpy.array([0.0, 0.5, 0.5], dtype))
+    k3, (ys, ks_before, auxs) = jax.lax.scan(recompute, pack(_tm(jax.numpy.zeros_like, x)),
+                                             jax.numpy.array([0.0, 0.5, 0.5], dtype))
     cat = lambda a, b: jax.numpy.concatenate([a, b[None]])  # noqa: E731
-    ys = _tm(cat, ys, pack(_axpy(dt, unpack(k3), x)))
+    y4 = _axpy(dt, unpack(k3), x)
+    ys = _tm(cat, ys, pack(y4))
     ks_before = _tm(cat, ks_before, k3)
+    auxs = _tm(cat, auxs, pre(p, t + dt, y4))
     nodes = jax.numpy.array([0.0, 0.5, 0.5, 1.0], dtype)
     weights = jax.numpy.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
 
     leaves, treedef = jax.tree_util.tree_flatten(p)
     want = [i for i, w in enumerate(pert.params) if w]
 
-    def f_packed(sel, tt, yp):
+    # the parameters that carry a derivative paired too: their cotangents (each a sum over the
+    # whole transposed right-hand side) then come from one fusion per pair
+    sel0 = tuple(leaves[i] for i in want)
+    ppack, punpack = _pairs(sel0) if paired else (_same, _same)
+    pconj = conj if ppack is not _same else _same
+
+    def f_packed(selp, tt, yp, aux):
         q = list(leaves)
-        for i, v in zip(want, sel):
+        for i, v in zip(want, punpack(selp)):
             q[i] = v
-        return pack(f(jax.tree_util.tree_unflatten(treedef, q), tt, unpack(yp)))
+        return pack(post(jax.tree_util.tree_unflatten(treedef, q), tt, unpack(yp), aux))
 
     gc = conj(pack(g))
 
@@ -241,10 +252,10 @@ def _adjoint_bwd(f, res, g):
 
     def transpose(carry, stage):
         ct_k_next, ct_x, ct_p, ct_t, ct_dt = carry
-        yp, kp_before, node, w = stage
+        yp, kp_before, aux, node, w = stage
         h = node * dt
         ct_k = _tm(lambda gi, ci: scale(w * dt, gi) + ci, gc, ct_k_next)
-        kp, vjp = jax.vjp(f_packed, [leaves[i] for i in want], t + h, yp)
+        kp, vjp = jax.vjp(lambda sel, tt, y: f_packed(sel, tt, y, aux), ppack(sel0), t + h, yp)
         ct_sel, ct_tt, ct_y = vjp(ct_k)
         ct_y = _tm(lambda z: once(z, h), ct_y)
         ct_x = _tm(jax.numpy.add, ct_x, ct_y)
@@ -254,9 +265,10 @@ def _adjoint_bwd(f, res, g):
         return (_tm(lambda z: scale(h, z), ct_y), ct_x, ct_p, ct_t + ct_tt, ct_dt), None
 
     zero = jax.numpy.zeros((), dtype)
-    init = (_tm(jax.numpy.zeros_like, gc), gc, [jax.numpy.zeros_like(leaves[i]) for i in want], zero, zero)
-    (_, ct_x, ct_p, ct_t, ct_dt), _ = jax.lax.scan(transpose, init, (ys, ks_before, nodes, weights), reverse=True)
+    init = (_tm(jax.numpy.zeros_like, gc), gc, [jax.numpy.zeros_like(v) for v in ppack(sel0)], zero, zero)
+    (_, ct_x, ct_p, ct_t, ct_dt), _ = jax.lax.scan(transpose, init, (ys, ks_before, auxs, nodes, weights), reverse=True)
     ct_leaves = [None] * len(leaves)
+    ct_p = punpack(pconj(tuple(ct_p)))
     for i, v in zip(want, ct_p):
         ct_leaves[i] = v
     return (jax.tree_util.tree_unflatten(treedef, ct_leaves), ct_t.astype(jax.numpy.result_type(t)) if pert.t else None,

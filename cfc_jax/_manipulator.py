@@ -75,6 +75,22 @@ def _trig_isolated_jvp(primals, tangents):
     return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
 
 
+@jax.custom_jvp
+def trig_given(q1, q2, tr: Trig) -> Trig:
+    """``tr``, the trigonometry of ``(q1, q2)`` computed before, with the derivatives of
+    ``trig`` with respect to ``q1``, ``q2`` (from the values; none with respect to ``tr``).
+    ``rk4_adjoint`` hands a stage's trigonometry from its recomputation to its transpose
+    with it, so the transpose does not evaluate it again."""
+    return tr
+
+
+@trig_given.defjvp
+def _trig_given_jvp(primals, tangents):
+    (_, _, tr), (dq1, dq2, _) = primals, tangents
+    d21 = dq2 - dq1
+    return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
+
+
 def plant_arm(p: Params) -> Params:
     """The arm the plant is: ``a1..a7`` with the ``payload`` [kg], a point mass at the tool.
 

@@ -127,7 +127,7 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
         # the step's reverse mode written out (``rk4_adjoint``): one state kept per step, the
         # stage inputs recomputed from three evaluations, each stage transposed once
         def own(i, t, x):
-            return rk4_adjoint(_derivative(rhs), p, t, x, dt)
+            return rk4_adjoint(_derivative(rhs), _closed_loop.PARTS.get(model), p, t, x, dt)
         own.stores_state = True
         return _closed_loop.initial_state(p, model), own, signals
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731

@@ -160,7 +160,7 @@ def test_written_out_adjoint_equals_jaxs_derivative_of_rk4(n_leaves):
     def run(own, p, x0, t0, dt):
         def step(x, i):
             t = t0 + i * dt
-            y = rk4_adjoint(f, p, t, x, dt) if own else rk4(lambda tt, z: f(p, tt, z), t, x, dt, scan_stages=True,
+            y = rk4_adjoint(f, None, p, t, x, dt) if own else rk4(lambda tt, z: f(p, tt, z), t, x, dt, scan_stages=True,
                                                                   pair_stages=True)
             return y, y[0]
         x, ys = jax.lax.scan(step, x0, jnp.arange(40.0))

@@ -646,7 +646,7 @@ def optimize_gains(
     if mode == "auto":
         mode = _auto_mode(model, len(gains))
     if mode == "forward":
-        remat = "segments"  # (what reverse mode would store; one program key for forward mode)
+        remat = "segments"  # (one program key for forward mode; "steps" is reverse mode only, rk4_adjoint)
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
            tuple(scen_j), n_scen, str(jnp.result_type(float)), board, remat)
     try:
@@ -867,8 +867,9 @@ def pareto_front(
     _sampled.plan(params, model, dt, t_final)
     warn_reduced_limits(params, model)
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
-    remat = reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
     forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
+    # (forward mode goes through the default checkpoint: "steps" is reverse mode only)
+    remat = "segments" if forward else reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
     opt, batched, errors = _pareto_programs((gains, model, t_final, dt, save_every, t_start, t_end, remat, forward))
     x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
     state = _strongly_typed(jax.vmap(opt.init)(x))

@@ -233,3 +233,13 @@ def test_forward_mode_line_search_stays_in_forward_mode():
     rev_scans = [e for e in _scans(jax.make_jaxpr(rev)(x).jaxpr) if e.params["reverse"]]
     fwd_scans = [e for e in _scans(jax.make_jaxpr(fwd)(x).jaxpr) if e.params["reverse"]]
     assert rev_scans and not fwd_scans
+
+
+def test_pareto_front_of_the_full_model_runs_in_forward_mode():
+    # one gain: forward mode (FORWARD_MAX_GAINS), which must not go through checkpoint="steps"
+    # (rk4_adjoint, reverse mode only) even where one state per step would fit in memory
+    p = cfc_jax.paper_params(profile="uniform", k_k=3000.0, k_c=50.0)
+    assert cfc_jax.reverse_checkpoint("full", 2, 20) == "steps"
+    front = cfc_jax.pareto_front(p, [1e5, 1e7], gains=("k_k",), model="full", t_final=2e-3, dt=1e-4,
+                                 save_every=5, steps=1)
+    assert np.all(np.isfinite(front.F_err)) and np.all(np.isfinite(front.gains["k_k"]))

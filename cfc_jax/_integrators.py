@@ -177,8 +177,16 @@ def rk4_adjoint(f, parts, p, t, x, dt):
     mode 4.1-4.9x -> 3.9-4.2x a forward rollout; BENCHMARKS.md, eleventh session). The same
     values as JAX's derivative of ``rk4`` to round-off (``tests/test_integrators.py``).
 
-    Reverse mode only: forward mode (``jax.jvp``, ``jax.jacfwd``) is refused by JAX for a
-    ``custom_vjp``; use ``rk4`` there (``simulate``'s default ``checkpoint``).
+    ``parts``: ``None``, or ``(pre(p, t, y) -> aux, post(p, t, y, aux) -> y')`` with
+    ``post(p, t, y, pre(p, t, y)) == f(p, t, y)``: each stage's transpose then takes ``aux``
+    from the stage's recomputation instead of evaluating it again. The transpose holds ``aux``
+    constant, so ``post`` must carry the derivative through ``aux`` itself, as
+    ``cfc_jax._manipulator.trig_given`` does for the full model's trigonometry; a ``post`` that
+    does not gives the right values and a wrong gradient.
+
+    Reverse mode only: forward mode (``jax.jvp``, ``jax.jacfwd``, ``jax.hessian``) is refused
+    by JAX for a ``custom_vjp``; use ``rk4`` there (``simulate``'s default ``checkpoint``).
+    Reverse over reverse works.
     """
     return rk4(lambda tt, y: f(p, tt, y), t, x, dt, **staged(True))
 

@@ -246,6 +246,17 @@ def _auto_mode(model: str, n_gains: int) -> str:
     return "forward" if n_gains <= FORWARD_MAX_GAINS[model] else "reverse"
 
 
+def _checkpoint_for(forward: bool, sampled: bool, model: str, n_rollouts: int, n_steps: int) -> str:
+    """``simulate``'s ``checkpoint`` for an optimization's gradients: in reverse mode one state
+    per step where that fits (faster; the continuous models only, since the board's state holds
+    its buffers too), else one per saved sample; in forward mode the default, since
+    ``"steps"`` is reverse mode only (``rk4_adjoint``) and forward mode stores nothing anyway
+    (one program key for forward mode)."""
+    if forward or sampled:
+        return "segments"
+    return reverse_checkpoint(model, n_rollouts, n_steps)
+
+
 _PROGRAMS: dict = {}
 
 
@@ -640,13 +651,9 @@ def optimize_gains(
     cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
                 if isinstance(cost, TrackingCost) else None)
     cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
-    # reverse mode stores one state per step where that fits (faster), the continuous models
-    # only (the board's state holds its buffers too)
-    remat = "segments" if sampled else reverse_checkpoint(model, n_scen, n_seg * save_every)
     if mode == "auto":
         mode = _auto_mode(model, len(gains))
-    if mode == "forward":
-        remat = "segments"  # (one program key for forward mode; "steps" is reverse mode only, rk4_adjoint)
+    remat = _checkpoint_for(mode == "forward", sampled, model, n_scen, n_seg * save_every)
     key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
            tuple(scen_j), n_scen, str(jnp.result_type(float)), board, remat)
     try:
@@ -868,8 +875,7 @@ def pareto_front(
     warn_reduced_limits(params, model)
     g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
     forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
-    # (forward mode goes through the default checkpoint: "steps" is reverse mode only)
-    remat = "segments" if forward else reverse_checkpoint(model, ratios.shape[0], n_seg * save_every)
+    remat = _checkpoint_for(forward, False, model, ratios.shape[0], n_seg * save_every)
     opt, batched, errors = _pareto_programs((gains, model, t_final, dt, save_every, t_start, t_end, remat, forward))
     x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
     state = _strongly_typed(jax.vmap(opt.init)(x))

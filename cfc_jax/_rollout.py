@@ -483,9 +483,11 @@ def simulate(
         full model's continuous RK4 the step's reverse mode is written out
         (``cfc_jax._integrators.rk4_adjoint``: 1.06-1.25x faster again, BENCHMARKS.md eleventh
         session), which makes it reverse mode only: JAX refuses forward mode (``jax.jvp``,
-        ``jax.jacfwd``) through ``"steps"`` ("can't apply forward-mode autodiff (jvp) to a
-        custom_vjp function"); forward mode goes through the default, which stores nothing
-        in forward mode anyway.
+        ``jax.jacfwd``, and so ``jax.hessian``, Hessian-vector products as
+        ``jax.jvp(jax.grad(...))`` and calling the function ``jax.linearize`` returns) through
+        ``"steps"`` ("can't apply forward-mode autodiff (jvp) to a custom_vjp function"); those
+        go through the default, which stores nothing in forward mode anyway. Reverse over
+        reverse (``jax.jacrev(jax.jacrev(...))``) works through ``"steps"``.
         ``False`` or ``"none"``: every intermediate of every step (for tests; memory-bound).
       control_period: [s] the full model's controller as it runs on a board
         (``cfc_jax._sampled``): the control is computed every ``control_period`` from the

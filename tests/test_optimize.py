@@ -235,6 +235,7 @@ def test_forward_mode_line_search_stays_in_forward_mode():
     assert rev_scans and not fwd_scans
 
 
+@pytest.mark.slow
 def test_pareto_front_of_the_full_model_runs_in_forward_mode():
     # one gain: forward mode (FORWARD_MAX_GAINS), which must not go through checkpoint="steps"
     # (rk4_adjoint, reverse mode only) even where one state per step would fit in memory

@@ -294,7 +294,7 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
 
 
 def full_trig(p: Params, t, x: FullState) -> man.Trig:
-    """The trigonometry ``full`` evaluates at ``(t, x)`` (``FULL_PARTS``)."""
+    """The trigonometry ``full`` evaluates at ``(t, x)`` (``PARTS``)."""
     return man.trig_isolated(x.q1, x.q2, t)
 
 

@@ -6,6 +6,7 @@ state after one step of size ``dt``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -91,8 +92,14 @@ def _cotangent_once(zs, h):
 def _cotangent_once_jvp(primals, tangents):
     (zs, h), (ts, _) = primals, tangents
     # (the output does not depend on h: its tangent is not needed)
-    one = jax.lax.complex(1.0 + 0.0 * h, 0.0 * h)
-    return zs, tuple(z / one for z in ts)
+    return zs, tuple(_by_one(z, h) for z in ts)
+
+
+def _by_one(z, h):
+    """``z`` divided by a run-time one made from ``h`` (complex for a complex ``z``): XLA's CPU
+    fusion does not duplicate a division into its consumers, so ``z`` is computed once."""
+    one = 1.0 + 0.0 * h
+    return z / (jax.lax.complex(one, 0.0 * h) if jax.numpy.iscomplexobj(z) else one)
 
 
 def pairs_pay() -> bool:
@@ -140,20 +147,14 @@ def _pairs(x):
 
 
 @jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
 class _Perturbed:
-    """Which inputs of ``rk4_adjoint`` carry a derivative (static, kept with its residuals)."""
+    """Which inputs of ``rk4_adjoint`` carry a derivative (static, kept with its residuals):
+    one flag per leaf of ``p``, and ``t``, ``dt``."""
 
-    def __init__(self, params, t, dt):
-        self.params, self.t, self.dt = tuple(params), bool(t), bool(dt)
-
-    def _key(self):
-        return self.params, self.t, self.dt
-
-    def __hash__(self):
-        return hash(self._key())
-
-    def __eq__(self, other):
-        return isinstance(other, _Perturbed) and other._key() == self._key()
+    params: tuple
+    t: bool
+    dt: bool
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
@@ -193,7 +194,8 @@ def rk4_adjoint(f, parts, p, t, x, dt):
 
 def _adjoint_fwd(f, parts, p, t, x, dt):
     value = lambda tree: jax.tree_util.tree_map(lambda v: v.value, tree)  # noqa: E731
-    pert = _Perturbed([v.perturbed for v in jax.tree_util.tree_leaves(p)], t.perturbed, dt.perturbed)
+    pert = _Perturbed(tuple(bool(v.perturbed) for v in jax.tree_util.tree_leaves(p)), bool(t.perturbed),
+                      bool(dt.perturbed))
     p, t, x, dt = value(p), t.value, value(x), dt.value
     return rk4_adjoint(f, parts, p, t, x, dt), (p, t, x, dt, pert)
 
@@ -211,13 +213,6 @@ def _adjoint_bwd(f, parts, res, g):
 
     def scale(s, z):  # s z for a real s, as the real arithmetic of the unpacked leaves
         return jax.lax.complex(s * jax.numpy.real(z), s * jax.numpy.imag(z)) if paired else s * z
-
-    def once(z, h):
-        # divided by a run-time one: XLA's CPU fusion does not duplicate a division into its
-        # consumers, so the stage input's cotangent is computed once and read by the two
-        # carries it feeds (see ``_cotangent_once``)
-        one = 1.0 + 0.0 * h
-        return z / (jax.lax.complex(one, 0.0 * h) if paired else one)
 
     pre, post = parts if parts is not None else (lambda p, t, y: (), lambda p, t, y, aux: f(p, t, y))
 
@@ -246,6 +241,7 @@ def _adjoint_bwd(f, parts, res, g):
     sel0 = tuple(leaves[i] for i in want)
     ppack, punpack = _pairs(sel0) if paired else (_same, _same)
     pconj = conj if ppack is not _same else _same
+    selp = ppack(sel0)
 
     def f_packed(selp, tt, yp, aux):
         q = list(leaves)
@@ -263,9 +259,10 @@ def _adjoint_bwd(f, parts, res, g):
         yp, kp_before, aux, node, w = stage
         h = node * dt
         ct_k = _tm(lambda gi, ci: scale(w * dt, gi) + ci, gc, ct_k_next)
-        kp, vjp = jax.vjp(lambda sel, tt, y: f_packed(sel, tt, y, aux), ppack(sel0), t + h, yp)
+        kp, vjp = jax.vjp(lambda sel, tt, y: f_packed(sel, tt, y, aux), selp, t + h, yp)
         ct_sel, ct_tt, ct_y = vjp(ct_k)
-        ct_y = _tm(lambda z: once(z, h), ct_y)
+        # computed once, read by the two carries it feeds (``_by_one``, as ``_cotangent_once``)
+        ct_y = _tm(lambda z: _by_one(z, h), ct_y)
         ct_x = _tm(jax.numpy.add, ct_x, ct_y)
         ct_p = [a + b for a, b in zip(ct_p, ct_sel)]
         if pert.dt:  # t + h, y = x + h k_before and x' = x + dt sum(b k)
@@ -273,7 +270,7 @@ def _adjoint_bwd(f, parts, res, g):
         return (_tm(lambda z: scale(h, z), ct_y), ct_x, ct_p, ct_t + ct_tt, ct_dt), None
 
     zero = jax.numpy.zeros((), dtype)
-    init = (_tm(jax.numpy.zeros_like, gc), gc, [jax.numpy.zeros_like(v) for v in ppack(sel0)], zero, zero)
+    init = (_tm(jax.numpy.zeros_like, gc), gc, [jax.numpy.zeros_like(v) for v in selp], zero, zero)
     (_, ct_x, ct_p, ct_t, ct_dt), _ = jax.lax.scan(transpose, init, (ys, ks_before, auxs, nodes, weights), reverse=True)
     ct_leaves = [None] * len(leaves)
     ct_p = punpack(pconj(tuple(ct_p)))

@@ -71,8 +71,13 @@ def _trig_isolated_jvp(primals, tangents):
     # equal to, cos and sin), and a backward pass that transposed all of that per stage.
     (q1, q2, token), (dq1, dq2, _) = primals, tangents
     tr = trig_isolated(q1, q2, token)
+    return tr, _trig_tangent(tr, dq1, dq2)
+
+
+def _trig_tangent(tr: Trig, dq1, dq2) -> Trig:
+    """The tangent of ``trig(q1, q2)`` for ``(dq1, dq2)``, from its values ``tr``."""
     d21 = dq2 - dq1
-    return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
+    return Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
 
 
 @jax.custom_jvp
@@ -87,8 +92,7 @@ def trig_given(q1, q2, tr: Trig) -> Trig:
 @trig_given.defjvp
 def _trig_given_jvp(primals, tangents):
     (_, _, tr), (dq1, dq2, _) = primals, tangents
-    d21 = dq2 - dq1
-    return tr, Trig(tr.c1 * dq1, -tr.s1 * dq1, tr.c2 * dq2, -tr.s2 * dq2, tr.c21 * d21, -tr.s21 * d21)
+    return tr, _trig_tangent(tr, dq1, dq2)
 
 
 def plant_arm(p: Params) -> Params:

@@ -123,12 +123,11 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
     rhs = _closed_loop.MODELS[model]
     step = INTEGRATORS[integrator]
     signals = lambda t, x: rhs(p, t, x)[1]  # noqa: E731
-    if adjoint and integrator == "rk4" and _closed_loop.SCAN_STAGES[model]:
+    if adjoint and _own_adjoint(model, integrator, sampling):
         # the step's reverse mode written out (``rk4_adjoint``): one state kept per step, the
         # stage inputs recomputed from three evaluations, each stage transposed once
         def own(i, t, x):
             return rk4_adjoint(_derivative(rhs), _closed_loop.PARTS.get(model), p, t, x, dt)
-        own.stores_state = True
         return _closed_loop.initial_state(p, model), own, signals
     f = lambda t, x: rhs(p, t, x)[0]  # noqa: E731
     how = staged(_closed_loop.SCAN_STAGES[model])
@@ -140,6 +139,12 @@ def system(p: Params, *, model: str, integrator: str, dt, sampling=None, counts=
         return step(f, t, x, dt, **how)
 
     return _closed_loop.initial_state(p, model), advance, signals
+
+
+def _own_adjoint(model: str, integrator: str, sampling) -> bool:
+    """Whether ``system(..., adjoint=True)`` steps by ``rk4_adjoint``: the continuous models
+    whose RK4 scans its stages (the full model)."""
+    return sampling is None and integrator == "rk4" and _closed_loop.SCAN_STAGES[model]
 
 
 @functools.cache
@@ -170,7 +175,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
     x0, advance, _ = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,
                             key=key, remat=checkpoint != "none", adjoint=checkpoint == "steps")
 
-    if checkpoint != "none" and not getattr(advance, "stores_state", False):
+    if checkpoint != "none" and not (checkpoint == "steps" and _own_adjoint(model, integrator, sampling)):
         # Also per step: the backward pass of a segment then keeps one state per step and
         # recomputes each step's intermediates just before transposing it, instead of
         # stacking every intermediate of the segment (full model, B 256, 2000 steps, f64:

@@ -7,9 +7,11 @@ numbers in the docstrings are the article's. What the code relies on beyond the
 article is in ``docs/model_notes.md`` and ``docs/perf_notes.md``.
 """
 
-import importlib.metadata as _metadata
-
+from ._arm import TWO_LINK, Arm, PlanarTwoLink
+from ._board import Board
+from ._checks import InputError
 from ._closed_form import (
+    CLOSED_FORM_UNITS,
     ClosedForm,
     SteadyState,
     closed_form,
@@ -20,51 +22,54 @@ from ._closed_form import (
     steady_state,
 )
 from ._closed_loop import MODELS, FullState, ReducedState, initial_state, reduced_normal_rate
-from ._compile import compiler_options, loop_kernels, use_loop_kernels
+from ._compile import compiler_options, loop_kernels, use_host_devices, use_loop_kernels
 from ._controller import combined_force_control
+from ._costs import AGGREGATES, TrackingCost, tracking_cost
 from ._environment import contact, surface
 from ._integrators import INTEGRATORS
-from ._io import code_version
-from ._optimize import (
-    OptimizeResult,
-    ParetoFront,
-    TrackingCost,
-    adam_optimizer,
-    default_optimizer,
-    optimize_gains,
-    pareto_front,
-    tracking_cost,
-)
+from ._io import CfcWarning, code_version, package_version
+from ._metrics import METRIC_UNITS, rollout_metrics, settled
+from ._optimize import OptimizePlan, OptimizeResult, adam_optimizer, default_optimizer, optimize_gains, plan_optimize
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
+from ._pareto import ParetoFront, pareto_front
+from ._planning import CHECKPOINTS, DEFAULT_DT, check_workspace, reverse_checkpoint
 from ._processes import ProcessLost, start_processes
-from ._rollout import CHECKPOINTS, DEFAULT_DT, Rollout, check_workspace, reverse_checkpoint, settled, simulate
+from ._rollout import Rollout, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, max_stable_dts, modes
-from ._sweep import SweepResult, rollout_metrics, sweep, use_host_devices
+from ._sweep import SweepPlan, SweepResult, plan_sweep, sweep
 from ._trajectory import desired_tangential
 
-try:
-    __version__ = _metadata.version("cfc_jax")
-except _metadata.PackageNotFoundError:  # running from a source tree
-    __version__ = "0.0.0+unknown"
+__version__ = package_version()
 
 __all__ = [
+    "AGGREGATES",
     "CHECKPOINTS",
+    "CLOSED_FORM_UNITS",
     "DEFAULT_DT",
     "FIELDS",
     "INTEGRATORS",
+    "METRIC_UNITS",
     "MODELS",
     "PROFILES",
+    "TWO_LINK",
     "UNITS",
+    "Arm",
+    "Board",
+    "CfcWarning",
     "ClosedForm",
     "FullState",
+    "InputError",
+    "OptimizePlan",
     "OptimizeResult",
     "Params",
     "ParetoFront",
+    "PlanarTwoLink",
     "ProcessLost",
     "ReducedState",
     "Rollout",
     "SteadyState",
+    "SweepPlan",
     "SweepResult",
     "TrackingCost",
     "adam_optimizer",
@@ -89,6 +94,8 @@ __all__ = [
     "paper_params",
     "pareto_front",
     "peak_rate",
+    "plan_optimize",
+    "plan_sweep",
     "reduced_normal_rate",
     "rest_bias",
     "reverse_checkpoint",

@@ -37,11 +37,22 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._arm import TWO_LINK as arm
 from ._params import Params, xi_0
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
 # was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
 # new shapes); under a caller's jit or vmap the inner jit is inlined.
+
+# Units of the closed-form twins a sweep reports beside its metrics (``steady_state``, ``peak_rate``).
+CLOSED_FORM_UNITS = {
+    "xi_ss": "m",
+    "F_err_ss": "N",
+    "F_en_ss": "N",
+    "tau": "s",
+    "in_contact": "bool",
+    "xi_dot_max": "m/s",
+}
 
 
 class SteadyState(NamedTuple):
@@ -103,19 +114,17 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
     arm mismatch.
     """
-    from . import _manipulator as man
-
     c_tau = c_tau_d
     for _ in range(iterations + 1):
-        q1, q2 = man.inverse_kinematics(p, c_tau, c_n)
-        tr = man.trig(q1, q2)
-        gh1, gh2 = man.gravity(man.controller_arm(p), tr)
-        g1, g2 = man.gravity(man.plant_arm(p), tr)
-        j11, j12, j21, j22 = man.jacobian(p, tr)
+        q1, q2 = arm.inverse_kinematics(p, c_tau, c_n)
+        tr = arm.kinematics(q1, q2)
+        gh1, gh2 = arm.gravity(arm.controller_model(p), tr)
+        g1, g2 = arm.gravity(arm.plant(p), tr)
+        j11, j12, j21, j22 = arm.jacobian(p, tr)
         d1, d2 = gh1 - g1, gh2 - g2
-        inv_det = 1.0 / man.jac_det(p, tr)
+        inv_det = 1.0 / arm.jacobian_det(p, tr)
         g_tau, g_n = (j22 * d1 - j21 * d2) * inv_det, (-j12 * d1 + j11 * d2) * inv_det
-        a11, a12, _ = man.cartesian_inertia(man.controller_arm(p), tr)
+        a11, a12, _ = arm.cartesian_inertia(arm.controller_model(p), tr)
         c_tau = c_tau_d + g_tau / (a11 * p.k_P)
     return g_n - a12 / a11 * g_tau
 

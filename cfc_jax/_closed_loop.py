@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
-from . import _manipulator as man
+from ._arm import TWO_LINK as arm
+from ._arm import Trig
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params, k_e_hat
@@ -135,7 +136,7 @@ class Control(NamedTuple):
     F_et: object
 
 
-def control_law(p: Params, t, m: Measurement, tr: man.Trig) -> Control:
+def control_law(p: Params, t, m: Measurement, tr: Trig) -> Control:
     r"""The combined force controller, eqs (22)-(30), mapped to joint torques by ``u = J^T U``.
 
     It knows the arm as ``controller_arm(p)`` and the surface stiffness as ``k_e_hat``.
@@ -163,13 +164,13 @@ class ControlTerms(NamedTuple):
     qh2: object
 
 
-def control_terms(p: Params, t, m: Measurement, tr: man.Trig) -> ControlTerms:
+def control_terms(p: Params, t, m: Measurement, tr: Trig) -> ControlTerms:
     """Eqs (23)-(30) up to the model-based torques (see ``control_law``)."""
     k_hat = k_e_hat(p)
     pos_d, vel_d, acc_d = desired_tangential(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
-    c_tau, c_n = man.forward_kinematics(p, tr)
-    j11, j12, j21, j22 = man.jacobian(p, tr)
+    c_tau, c_n = arm.tool_position(p, tr)
+    j11, j12, j21, j22 = arm.jacobian(p, tr)
     v_tau = j11 * m.w1 + j12 * m.w2  # eq (3)
     v_n = j21 * m.w1 + j22 * m.w2
 
@@ -180,24 +181,24 @@ def control_terms(p: Params, t, m: Measurement, tr: man.Trig) -> ControlTerms:
     F_et = p.mu * jnp.abs(m.F_en) * friction_sign(p, v_tau)  # cancels the measured friction
     FC_tau, FC_n = F_et, fc.U_F + m.F_en  # eq (25) plus the reaction feed forward
 
-    qh1, qh2 = man.jac_solve(p, tr, v_tau, m.F_dot / k_hat)
-    jd1, jd2 = man.jac_dot_times(p, tr, m.w1, m.w2, qh1, qh2)
-    r1, r2 = man.jac_solve(p, tr, beta_tau - jd1, beta_n - jd2)  # J^-1 (beta - J' q_hat')
+    qh1, qh2 = arm.jacobian_solve(p, tr, v_tau, m.F_dot / k_hat)
+    jd1, jd2 = arm.jacobian_rate_times(p, tr, m.w1, m.w2, qh1, qh2)
+    r1, r2 = arm.jacobian_solve(p, tr, beta_tau - jd1, beta_n - jd2)  # J^-1 (beta - J' q_hat')
     return ControlTerms(fc, F_et, FC_tau, FC_n, r1, r2, qh1, qh2)
 
 
-def torques(p: Params, tr: man.Trig, m: Measurement, c: ControlTerms) -> Control:
+def torques(p: Params, tr: Trig, m: Measurement, c: ControlTerms) -> Control:
     """``u = M_hat r + C_hat q_hat' + F_hat + G_hat + J^T F_C`` with the controller's arm."""
-    a = man.controller_arm(p)
+    a = arm.controller_model(p)
     r1, r2, qh1, qh2, FC_tau, FC_n = c.r1, c.r2, c.qh1, c.qh2, c.FC_tau, c.FC_n
-    j11, j12, j21, j22 = man.jacobian(p, tr)
-    m11, m12, m22 = man.mass_matrix(a, tr)
-    cq1, cq2 = man.coriolis_times(a, tr, m.w1, m.w2, qh1, qh2)
-    fv1, fv2 = man.viscous(a, m.w1, m.w2)
-    g1, g2 = man.gravity(a, tr)
+    j11, j12, j21, j22 = arm.jacobian(p, tr)
+    m11, m12, m22 = arm.mass_matrix(a, tr)
+    cq1, cq2 = arm.coriolis_times(a, tr, m.w1, m.w2, qh1, qh2)
+    fv1, fv2 = arm.viscous(a, m.w1, m.w2)
+    g1, g2 = arm.gravity(a, tr)
     t1 = m11 * r1 + m12 * r2 + cq1 + fv1 + g1  # the model-based torques, J^T (A beta + H v_hat + B)
     t2 = m12 * r1 + m22 * r2 + cq2 + fv2 + g2
-    inv_det = 1.0 / man.jac_det(p, tr)
+    inv_det = 1.0 / arm.jacobian_det(p, tr)
     um1 = (j22 * t1 - j21 * t2) * inv_det  # J^-T
     um2 = (-j12 * t1 + j11 * t2) * inv_det
     u1 = t1 + j11 * FC_tau + j21 * FC_n
@@ -205,41 +206,38 @@ def torques(p: Params, tr: man.Trig, m: Measurement, c: ControlTerms) -> Control
     return Control(u1, u2, c.fc.U_n, c.fc.U_v, c.fc.U_F, um1, um2, c.F_et)
 
 
-def arm_acceleration(p: Params, tr: man.Trig, w1, w2, u1, u2, lam_tau, lam_n):
+def arm_acceleration(p: Params, tr: Trig, w1, w2, u1, u2, lam_tau, lam_n):
     """Eq (1) solved for ``q''`` [rad/s^2] with the plant's arm (``plant_arm``, payload included):
     ``M q'' = u - C q' - F - G + J^T lambda``."""
-    a = man.plant_arm(p)
-    j11, j12, j21, j22 = man.jacobian(p, tr)
-    cw1, cw2 = man.coriolis_times(a, tr, w1, w2, w1, w2)
-    fv1, fv2 = man.viscous(a, w1, w2)
-    g1, g2 = man.gravity(a, tr)
+    a = arm.plant(p)
+    j11, j12, j21, j22 = arm.jacobian(p, tr)
+    cw1, cw2 = arm.coriolis_times(a, tr, w1, w2, w1, w2)
+    fv1, fv2 = arm.viscous(a, w1, w2)
+    g1, g2 = arm.gravity(a, tr)
     b1 = u1 - cw1 - fv1 - g1 + j11 * lam_tau + j21 * lam_n
     b2 = u2 - cw2 - fv2 - g2 + j12 * lam_tau + j22 * lam_n
-    return man.mass_solve(a, tr, b1, b2)
+    return arm.mass_solve(a, tr, b1, b2)
 
 
-def continuous_acceleration(p: Params, tr: man.Trig, w1, w2, c: ControlTerms, lam_tau, lam_n):
+def continuous_acceleration(p: Params, tr: Trig, w1, w2, c: ControlTerms, lam_tau, lam_n):
     r"""``q''`` of eq (1) under ``torques`` evaluated at the same instant, in one expression:
     ``q'' = r + M^-1 [(M_hat - M) r + C_hat q_hat' - C q' + (F_hat - F) + (G_hat - G) + J^T (F_C + lambda)]``
     (the same as ``arm_acceleration(torques(...))``; without mismatch the differences vanish and
     this is eq (31) joint-wise, with fewer operations per step)."""
-    a, ah = man.plant_arm(p), man.controller_arm(p)
-    j11, j12, j21, j22 = man.jacobian(p, tr)
-    d1, d2, d3 = ah.a1 - a.a1, (ah.a2 - a.a2) * tr.c21, ah.a3 - a.a3
+    j11, j12, j21, j22 = arm.jacobian(p, tr)
     f_tau, f_n = c.FC_tau + lam_tau, c.FC_n + lam_n
-    b1 = (d1 * c.r1 + d2 * c.r2 - tr.s21 * w2 * (ah.a2 * c.qh2 - a.a2 * w2) + (ah.a4 - a.a4) * w1
-          + (ah.a6 - a.a6) * tr.c1 + j11 * f_tau + j21 * f_n)
-    b2 = (d2 * c.r1 + d3 * c.r2 + tr.s21 * w1 * (ah.a2 * c.qh1 - a.a2 * w1) + (ah.a5 - a.a5) * w2
-          + (ah.a7 - a.a7) * tr.c2 + j12 * f_tau + j22 * f_n)
-    m1, m2 = man.mass_solve(a, tr, b1, b2)
+    e1, e2 = arm.model_error_torques(p, tr, w1, w2, c.r1, c.r2, c.qh1, c.qh2)
+    b1 = e1 + j11 * f_tau + j21 * f_n
+    b2 = e2 + j12 * f_tau + j22 * f_n
+    m1, m2 = arm.mass_solve(arm.plant(p), tr, b1, b2)
     return c.r1 + m1, c.r2 + m2
 
 
-def contact_at(p: Params, tr: man.Trig, w1, w2):
+def contact_at(p: Params, tr: Trig, w1, w2):
     """The tool and the surface under it: ``(c_tau, c_n, v_tau, v_n, s, F_en, lam_tau, lam_n)``
     (eqs 3, 57, 72, 74) for the configuration ``tr`` and joint rates ``w``."""
-    c_tau, c_n = man.forward_kinematics(p, tr)
-    j11, j12, j21, j22 = man.jacobian(p, tr)
+    c_tau, c_n = arm.tool_position(p, tr)
+    j11, j12, j21, j22 = arm.jacobian(p, tr)
     v_tau, v_n = j11 * w1 + j12 * w2, j21 * w1 + j22 * w2
     s = surface(p, c_tau)
     F_en, _ = contact(p, c_n - s)
@@ -265,7 +263,7 @@ def plant_signals(p: Params, t, tr, x, ctl: Control, phys) -> dict:
     )
 
 
-def full(p: Params, t, x: FullState, trig=man.trig_isolated):
+def full(p: Params, t, x: FullState, trig=arm.kinematics_isolated):
     r"""Full nonlinear closed loop in joint space, continuous control.
 
     The controller (``control_law``) reads the exact ``q``, ``q'`` and normal force; it
@@ -282,7 +280,7 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     """
     # named, so that a checkpoint around an evaluation can keep these six values for the
     # backward pass and recompute only the arithmetic after them (``REMAT_POLICY``)
-    tr = man.Trig(*(checkpoint_name(v, "trig") for v in trig(x.q1, x.q2, t)))
+    tr = Trig(*(checkpoint_name(v, "trig") for v in trig(x.q1, x.q2, t)))
     phys = contact_at(p, tr, x.w1, x.w2)
     F_en, lam_tau, lam_n = phys[5], phys[6], phys[7]
     F_ddot = force_filter_ddot(p, F_en, x.F_f, x.F_f_dot)
@@ -293,15 +291,15 @@ def full(p: Params, t, x: FullState, trig=man.trig_isolated):
     return dx, plant_signals(p, t, tr, x, torques(p, tr, m, terms), phys)
 
 
-def full_trig(p: Params, t, x: FullState) -> man.Trig:
+def full_trig(p: Params, t, x: FullState) -> Trig:
     """The trigonometry ``full`` evaluates at ``(t, x)`` (``PARTS``)."""
-    return man.trig_isolated(x.q1, x.q2, t)
+    return arm.kinematics_isolated(x.q1, x.q2, t)
 
 
-def full_given_trig(p: Params, t, x: FullState, tr: man.Trig):
+def full_given_trig(p: Params, t, x: FullState, tr: Trig):
     """``full(p, t, x)[0]`` from its trigonometry ``tr = full_trig(p, t, x)``, computed before;
     the same values and derivatives (``trig_given``)."""
-    return full(p, t, x, trig=lambda q1, q2, _: man.trig_given(q1, q2, tr))[0]
+    return full(p, t, x, trig=lambda q1, q2, _: arm.kinematics_given(q1, q2, tr))[0]
 
 
 MODELS = {"reduced": reduced, "full": full}
@@ -335,8 +333,8 @@ def initial_state(p: Params, model: str):
     c_n = jnp.zeros_like(pos_d)
     if model == "reduced":
         return ReducedState(pos_d, vel_d, c_n)
-    q1, q2 = man.inverse_kinematics(p, pos_d, c_n)
-    tr = man.trig(q1, q2)
-    w1, w2 = man.jac_solve(p, tr, vel_d, 0.0 * vel_d)
+    q1, q2 = arm.inverse_kinematics(p, pos_d, c_n)
+    tr = arm.kinematics(q1, q2)
+    w1, w2 = arm.jacobian_solve(p, tr, vel_d, 0.0 * vel_d)
     F_en, _ = contact(p, c_n - surface(p, pos_d))
     return FullState(q1, q2, w1, w2, F_en, jnp.zeros_like(F_en))

@@ -23,7 +23,6 @@ one through its thunk executor (BENCHMARKS.md, eighth session).
 from __future__ import annotations
 
 import functools
-import inspect
 import os
 import re
 import shlex
@@ -49,13 +48,15 @@ LOOP_KERNEL_FLAG = f"--xla_backend_extra_options={LOOP_KERNEL_OPTION}={LOOP_KERN
 LOOP_KERNEL_OPT_OUT = "CFC_JAX_LOOP_KERNELS"  # "0": use_loop_kernels changes nothing
 
 
-def _backend_started() -> bool:
+def backend_started() -> bool:
+    """Whether JAX's backends have started (after which ``XLA_FLAGS`` and the host device count
+    are fixed). Public JAX has no query for it; ``jax_num_cpu_devices``' validator refuses an
+    update once they have, so setting it to its own value answers without changing anything."""
     try:
-        from jax._src import xla_bridge
-
-        return xla_bridge.backends_are_initialized()
-    except (ImportError, AttributeError):  # another JAX: assume it has started (change nothing)
+        jax.config.update("jax_num_cpu_devices", jax.config.jax_num_cpu_devices)
+    except RuntimeError:
         return True
+    return False
 
 
 def _jaxlib_reads_the_bound() -> bool:
@@ -122,7 +123,7 @@ def use_loop_kernels() -> bool:
     ``CFC_JAX_LOOP_KERNELS=0`` (this alone) or with ``CFC_JAX_XLA_DEFAULTS=1`` (every option
     of cfc_jax's). Subprocesses inherit both the flag and the opt-outs."""
     if (os.environ.get(OPT_OUT) == "1" or os.environ.get(LOOP_KERNEL_OPT_OUT) == "0" or not _jaxlib_reads_the_bound()
-            or _backend_started()):
+            or backend_started()):
         return loop_kernels()
     flags = os.environ.get("XLA_FLAGS", "")
     # a value that does not start with "-" is a file of flags to XLA: leave it alone
@@ -188,41 +189,6 @@ def compiler_options(model: str | None = None, dtype=None, platform: str | None 
     return {k: v for k, v in opts.items() if accepted(((k, v),))}
 
 
-def _top_level() -> bool:
-    # JAX takes compiler options on a top-level jit only (a jit called inside another
-    # transformation is inlined into the outer program, which compiles with the outer options)
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # another JAX: no options rather than an error
-        return False
-    return trace_state_clean()
-
-
-MAX_PROGRAMS = 16  # compiled argument signatures kept per program (the oldest dropped)
-
-
-def _leaf_key(x):
-    # what an executable is specialized to: shape, dtype, weak type and placement of an
-    # array (whether committed to its device too); the type alone of a Python scalar (its
-    # value is traced, weakly typed)
-    if isinstance(x, jax.Array):
-        # typed PRNG keys have no weak_type
-        return (x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding, getattr(x, "committed", True))
-    if hasattr(x, "dtype") and hasattr(x, "shape"):
-        return (tuple(x.shape), str(x.dtype))
-    return (type(x),)
-
-
-def _trace_context():
-    # the global settings jax.jit keys its own cache on (x64, the default device, PRNG
-    # implementation, promotion rules, ...); None where this JAX does not expose them
-    try:
-        from jax._src.config import trace_context
-    except ImportError:
-        return None
-    return trace_context()
-
-
 def _eager_or_debugging() -> bool:
     # disable_jit runs eagerly, and debug_nans/infs re-run a failing program op by op: both
     # need jax.jit's own path
@@ -231,66 +197,64 @@ def _eager_or_debugging() -> bool:
                 or getattr(c, "jax_debug_infs", False))
 
 
+def _nested(error: ValueError) -> bool:
+    # what jax.jit raises for compiler options on a jit inside another transformation
+    return "compiler_options" in str(error) and "top-level" in str(error)
+
+
 def jit(fun=None, *, options=None, **kwargs):
     """``jax.jit`` that compiles with ``compiler_options()`` when called at top level.
 
+    Why not ``jax.jit(fun, compiler_options=...)`` alone: JAX refuses compiler options on a
+    ``jit`` called inside another ``jit`` or ``grad`` ("``compiler_options`` can only be passed
+    to top-level ``jax.jit``"), and cfc_jax's programs are called both ways (``simulate`` at
+    top level and inside a user's ``jax.jit(jax.vmap(...))`` or ``jax.grad``). The options
+    matter where they apply: the reduced model's float64 sweep runs 1.3x faster with the loop
+    emitters (``benchmarks/sweep_speed.py``), the full model 1.1-1.3x faster with 512-bit
+    vectors on an AVX-512 CPU (``benchmarks/throughput.py``). So a call is first made to the
+    ``jax.jit`` with the options; where JAX refuses them (nested), to the plain one, which the
+    outer program inlines and compiles with its own options.
+
     ``options``: a function of no arguments giving the options instead (a sweep's program
     passes its model, dtype and platform to ``compiler_options``); called once, at the first
-    call.
-
-    JAX takes compiler options on a top-level ``jit`` only: called inside ``jit``, ``vmap``
-    or ``grad`` this is the plain ``jax.jit``, part of the outer program (whose options apply),
-    and its trace is shared with the top-level calls. At top level the program is lowered by
-    that same ``jax.jit`` and compiled with the options, once per argument signature (shapes,
-    dtypes, weak types, placements, static arguments by type and value, JAX's global settings;
-    the ``MAX_PROGRAMS`` most recent kept). Without options (another CPU,
+    call, so that importing cfc_jax starts no JAX backend. Without options (another CPU,
     ``CFC_JAX_XLA_DEFAULTS=1``), under ``jax.disable_jit`` or ``debug_nans``/``debug_infs``,
-    with a static argument passed by position or not hashable, every call is the plain ``jit``.
-    The options are read at the first call, so that importing cfc_jax starts no JAX backend."""
+    every call is the plain ``jax.jit``."""
     if fun is None:
         return functools.partial(jit, options=options, **kwargs)
     if "compiler_options" in kwargs:
         raise TypeError("cfc_jax._compile.jit chooses the compiler options itself")
-    static = kwargs.get("static_argnames", ())
-    static = (static,) if isinstance(static, str) else tuple(static)
-    if kwargs.get("static_argnums") is not None:
-        raise TypeError("cfc_jax._compile.jit takes static arguments by name only")
-    jitted = functools.cache(lambda: jax.jit(fun, **kwargs))
+    plain = functools.cache(lambda: jax.jit(fun, **kwargs))
     options = functools.cache(options or compiler_options)
-    # how many positional arguments a call may pass before one would be static (a static
-    # passed by position goes through jax.jit's own path)
-    first_static = float("inf")
-    if static:
-        try:
-            names = list(inspect.signature(fun).parameters)
-            first_static = min((names.index(k) for k in static if k in names), default=first_static)
-        except (TypeError, ValueError):
-            first_static = 0
-    compiled = {}
+    tuned = functools.cache(lambda: jax.jit(fun, compiler_options=options(), **kwargs) if options() else None)
 
     @functools.wraps(fun)
     def call(*args, **kw):
-        opts = options()
-        context = _trace_context()
-        if not opts or context is None or len(args) > first_static or _eager_or_debugging() or not _top_level():
-            return jitted()(*args, **kw)
-        dyn = {k: v for k, v in kw.items() if k not in static}
-        leaves, tree = jax.tree_util.tree_flatten((args, dyn))
-        key = (tree, tuple(_leaf_key(v) for v in leaves),
-               tuple(sorted((k, type(kw[k]), kw[k]) for k in kw if k in static)), context)
+        program = tuned()
+        if program is None or _eager_or_debugging():
+            return plain()(*args, **kw)
         try:
-            hash(key)
-        except TypeError:  # an unhashable static: let jax.jit say so
-            return jitted()(*args, **kw)
-        exe = compiled.get(key)
-        if exe is None:
-            exe = jitted().lower(*args, **kw).compile(opts)
-            if len(compiled) >= MAX_PROGRAMS:
-                compiled.pop(next(iter(compiled)))
-            compiled[key] = exe
-        return exe(*args, **dyn)
+            return program(*args, **kw)
+        except ValueError as e:
+            if not _nested(e):
+                raise
+        return plain()(*args, **kw)
 
-    call.jitted = jitted  # the jax.jit object
-    call.lower = lambda *a, **k: jitted().lower(*a, **k)
-    call._cache_size = lambda: jitted()._cache_size() + len(compiled)
+    call.lower = lambda *a, **k: (tuned() or plain()).lower(*a, **k)
+    call.cache_size = lambda: plain()._cache_size() + (tuned()._cache_size() if tuned() is not None else 0)
     return call
+
+
+def use_host_devices(n: int) -> None:
+    """Split this machine's CPU into ``n`` JAX devices (``jax_num_cpu_devices``), so a
+    sweep's batch is sharded over ``n`` cores, and compile loops as single kernels
+    (``use_loop_kernels``). Must run before any JAX computation."""
+    use_loop_kernels()
+    if backend_started():
+        if len(jax.devices("cpu")) == n:
+            return
+        raise RuntimeError(
+            f"use_host_devices({n}) must come before any JAX computation; JAX already runs with "
+            f"{len(jax.devices('cpu'))} CPU device(s)."
+        )
+    jax.config.update("jax_num_cpu_devices", int(n))

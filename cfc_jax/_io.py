@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.metadata
 import io
 import json
 import math
@@ -25,6 +26,8 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+
+from ._checks import InputError
 
 _PKG = os.path.dirname(os.path.abspath(__file__))
 
@@ -77,16 +80,16 @@ def check_folder(out: str, label: str) -> None:
     """A folder that can be made and written: a non-empty name, not a file, not under a
     file, writable. ``ValueError`` in one line starting with ``label`` otherwise."""
     if not out or not out.strip():
-        raise ValueError(f"{label.split('=')[0]} is empty; give a folder name.")
+        raise InputError(f"{label.split('=')[0]} is empty; give a folder name.")
     if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"{label} is a file, not a folder.")
+        raise InputError(f"{label} is a file, not a folder.")
     parent = os.path.abspath(out)
     while not os.path.exists(parent):
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
-        raise ValueError(f"{label}: {parent} is a file, so no folder can be made under it.")
+        raise InputError(f"{label}: {parent} is a file, so no folder can be made under it.")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{label}: {parent} is not writable.")
+        raise InputError(f"{label}: {parent} is not writable.")
 
 
 def json_safe(obj):
@@ -125,6 +128,14 @@ def _git(*args) -> str | None:
     return proc.stdout.strip() if proc.returncode == 0 else None
 
 
+def package_version() -> str:
+    """The installed package's version (``0.0.0+unknown`` in a source tree never installed)."""
+    try:
+        return importlib.metadata.version("cfc_jax")
+    except importlib.metadata.PackageNotFoundError:
+        return "0.0.0+unknown"
+
+
 @functools.lru_cache(maxsize=1)
 def source_hash() -> str:
     """SHA-256 over the package's own ``.py`` files (names and contents): what computed a result."""
@@ -148,8 +159,6 @@ def code_version() -> dict:
     import jax
     import jaxlib
 
-    from . import __version__
-
     commit = "unknown"
     top = _git("rev-parse", "--show-toplevel")
     if top and os.path.abspath(os.path.join(top, "cfc_jax")) == _PKG:
@@ -157,7 +166,7 @@ def code_version() -> dict:
         if sha:
             dirty = _git("status", "--porcelain", "--untracked-files=no")
             commit = sha + ("-dirty" if dirty else "")
-    return {"version": __version__, "commit": commit, "source_sha256": source_hash(),
+    return {"version": package_version(), "commit": commit, "source_sha256": source_hash(),
             "jax": jax.__version__, "jaxlib": jaxlib.__version__}
 
 

@@ -1,18 +1,16 @@
 r"""Gain design by gradient descent through simulated rollouts (optax).
 
 The paper picks ``k_k`` and ``k_c`` by hand from steady-state formulas (section 5.2).
-Here a cost of the simulated response is minimized over the gains, with the gradient
-taken through the ``lax.scan`` of ``simulate`` (forward mode for a few gains, reverse mode
-beyond, storing one state per step where that fits, else per saved sample), for either model,
-over many scenarios at once.
+Here a cost of the simulated response (``cfc_jax._costs``) is minimized over the gains, with
+the gradient taken through the ``lax.scan`` of ``simulate`` (forward mode for a few gains,
+reverse mode beyond, storing one state per step where that fits, else per saved sample), for
+either model, over many scenarios at once.
 
-Known optimum (tested): for the steady-state window cost of the reduced model,
-``J = w_F F_err^2 + w_xi xi^2`` with ``F_err = k_e h k_k / D``, ``xi = k_FP k_e h / D``,
-``D = k_FP k_e + k_k``:
-
-.. math::
-    \frac{dJ}{dk_k} \propto 2 w_F k_k D - 2 (w_F k_k^2 + w_{xi} k_{FP}^2) = 0
-    \;\Rightarrow\; k_k^* = \frac{w_{xi}}{w_F}\,\frac{k_{FP}}{k_e}.
+The driver is plan, run, collect: ``plan_optimize`` validates every argument and checks the
+start (stability bound, workspace, checkpoint path) without compiling anything (the command
+line calls it before it writes anything); ``optimize_gains`` then builds or reuses the
+compiled programs, sets aside the scenarios that diverge at the start, takes the steps
+(resuming from a checkpoint file) and collects an ``OptimizeResult``.
 """
 
 from __future__ import annotations
@@ -34,84 +32,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _compile, _sampled
+from . import _board, _compile
+from ._board import Board
+from ._checks import InputError, check_choice, seconds, whole_number
 from ._closed_loop import MODELS
+from ._costs import AGGREGATES, TrackingCost, check_names, make_loss
 from ._io import CfcWarning, Progress, code_version, write_npz
-from ._params import ARRAY_FIELDS, Params, check_choice, suggest, with_fields
-from ._rollout import (
-    Rollout,
-    check_unbatched,
-    check_workspace,
-    plan_steps,
-    resolve_dt,
-    reverse_checkpoint,
-    seconds,
-    simulate,
-    warn_reduced_limits,
-)
+from ._params import ARRAY_FIELDS, Params, with_fields
+from ._planning import check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint
+from ._rollout import Rollout
 from ._stability import max_stable_dts
-
-AGGREGATES = ("mean", "worst", "cvar")
-
-
-class TrackingCost:
-    r"""Time mean of ``w_F F_err^2 + w_xi xi^2 + w_u U_F^2`` over ``t_start <= t <= t_end``.
-
-    Units: ``w_F`` [1/N^2], ``w_xi`` [1/m^2], ``w_u`` [1/N^2] make the cost dimensionless.
-    Samples that are NaN (after a divergence) are left out of the mean; use the
-    rollout's ``diverged`` flag to exclude the run (``optimize_gains`` does). The window
-    is an attribute, so ``optimize_gains`` refuses a window that holds no saved sample.
-    """
-
-    def __init__(self, w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None):
-        for name, w in (("w_F", w_F), ("w_xi", w_xi), ("w_u", w_u)):
-            if not isinstance(w, jax.core.Tracer):
-                v = np.asarray(w, dtype=float)
-                if v.shape != () or not np.isfinite(v) or v < 0:
-                    raise ValueError(f"tracking_cost: {name} must be a finite number >= 0, got {w!r}.")
-        for name, t in (("t_start", t_start), ("t_end", t_end)):
-            if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)):
-                raise ValueError(f"tracking_cost: {name} must be a finite number of seconds, got {t!r}.")
-        if t_end is not None and t_end < t_start:
-            raise ValueError(f"tracking_cost: t_end={t_end} s is before t_start={t_start} s.")
-        self.w_F, self.w_xi, self.w_u, self.t_start, self.t_end = w_F, w_xi, w_u, t_start, t_end
-
-    def window_mask(self, t):
-        m = t >= self.t_start
-        if self.t_end is not None:
-            m = m & (t <= self.t_end)
-        return m
-
-    def __call__(self, r: Rollout):
-        m = self.window_mask(r.t)
-        val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2 + self.w_u * r.U_F**2
-        m = m & jnp.isfinite(val)
-        total = jnp.sum(jnp.where(m, val, 0.0))
-        return total / jnp.maximum(jnp.sum(m.astype(val.dtype)), 1.0)
-
-    def __repr__(self):
-        return (f"tracking_cost(w_F={self.w_F!r}, w_xi={self.w_xi!r}, w_u={self.w_u!r}, t_start={self.t_start!r}, "
-                f"t_end={self.t_end!r})")
-
-
-def _tc_flatten(c: TrackingCost):
-    # weights and window are leaves: a new weight reuses the compiled optimization
-    return (c.w_F, c.w_xi, c.w_u, c.t_start, c.t_end), None
-
-
-def _tc_unflatten(_, children) -> TrackingCost:
-    c = object.__new__(TrackingCost)
-    c.w_F, c.w_xi, c.w_u, c.t_start, c.t_end = children
-    return c
-
-
-jax.tree_util.register_pytree_node(TrackingCost, _tc_flatten, _tc_unflatten)
-
-
-def tracking_cost(w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None) -> TrackingCost:
-    r"""Time mean of ``w_F F_err^2 + w_xi xi^2 + w_u U_F^2`` over ``t_start <= t <= t_end``
-    (a ``TrackingCost``; weights must be ``>= 0``)."""
-    return TrackingCost(w_F, w_xi, w_u, t_start, t_end)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,8 +79,8 @@ def default_optimizer() -> optax.GradientTransformationExtraArgs:
     steady-state window cost it recovers the closed-form optimum to 1e-13 in 25
     iterations, where Adam with a cosine-decayed step (the usual default for noisy
     gradients) overshoots flat basins with its momentum and stopped 16-48 % away in 100
-    steps (measured here; see ``adam_optimizer`` for the alternative). In log space
-    the gains' different scales do not matter.
+    steps (``tests/test_optimize.py``; see ``adam_optimizer`` for the alternative). In log
+    space the gains' different scales do not matter.
     """
     return optax.lbfgs()
 
@@ -162,76 +92,10 @@ def adam_optimizer(steps: int, learning_rate: float = 0.1) -> optax.GradientTran
     return optax.chain(optax.zero_nans(), optax.adam(schedule))
 
 
-def _aggregate(losses, ok, how: str, alpha: float):
-    okf = ok.astype(losses.dtype)
-    safe = jnp.where(ok, losses, 0.0)
-    if how == "mean":
-        return jnp.sum(safe) / jnp.maximum(jnp.sum(okf), 1.0)
-    if how == "worst":
-        return jnp.max(jnp.where(ok, losses, -jnp.inf))
-    if how == "cvar":
-        # mean of the worst ceil(alpha * S) healthy scenarios
-        n = losses.shape[0]
-        k = max(1, math.ceil(alpha * n))
-        top = jax.lax.top_k(jnp.where(ok, losses, -jnp.inf), k)[0]
-        topok = jnp.isfinite(top)
-        return jnp.sum(jnp.where(topok, top, 0.0)) / jnp.maximum(jnp.sum(topok.astype(top.dtype)), 1.0)
-    check_choice("aggregate", how, AGGREGATES)
-
-
-def _check_names(names, what):
-    for g in names:
-        if g not in ARRAY_FIELDS:
-            raise ValueError(f"{what} names an unknown field {g!r}." + suggest(g, ARRAY_FIELDS))
-
-
-def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None, board=(), checkpoint=True):
-    """``loss(log_gains, exclude, params, scenarios, cost) -> (objective, (aggregate,
-    scenario_losses, diverged))``, pure and differentiable. Parameters, scenario values and
-    (for a ``TrackingCost``) the cost's weights are arguments, so one compiled program
-    serves every call of the same structure. ``objective`` is the aggregate over the
-    healthy scenarios, or ``inf`` while a scenario not in ``exclude`` ``(S,)`` diverges.
-    A ``cost`` given here (any callable) is closed over instead of passed. ``board``: the
-    sampled controller's settings ``((name, value), ...)`` for ``simulate``; a scenario column
-    ``"_key"`` (raw key data) is the noise key of each scenario."""
-    fixed_cost = cost
-    board = dict(board)
-    key_impl = board.pop("key_impl", "threefry2x32")
-
-    def loss(log_g, exclude, params, scen, cost):
-        cost = fixed_cost if fixed_cost is not None else cost
-
-        def one(sc):
-            sc = dict(sc)
-            key = sc.pop("_key", None)
-            if key is not None:
-                key = jax.random.wrap_key_data(key, impl=key_impl)
-            q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
-            r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                         key=key, checkpoint=checkpoint, **board)
-            c = cost(r)
-            return jnp.where(r.diverged, 0.0, c), r.diverged
-
-        if scen:
-            losses, div = jax.vmap(one)(scen)
-        else:
-            l0, d0 = one({})
-            losses, div = l0[None], d0[None]
-        healthy = _aggregate(losses, ~div & ~exclude, aggregate, cvar_alpha)
-        # The objective is +inf once a scenario that was healthy at the start diverges,
-        # so a line search never steps into divergence (numerical or physical) to shed
-        # that scenario's cost; its gradient comes from the healthy scenarios only and
-        # stays finite (the rollout's NaN are constants: see Rollout).
-        objective = jnp.where(jnp.any(div & ~exclude), jnp.inf, healthy)
-        return objective, (healthy, losses, div)
-
-    return loss
-
-
 _DEFAULT_OPT = None
 # ``mode="auto"``: forward mode up to this many gains, reverse mode beyond. Measured
 # (``benchmarks/gradients.py --shared-gains``: B 256 scenarios, 2000 steps, f64, one core;
-# each over a forward evaluation; BENCHMARKS.md seventh session): full model, forward
+# each over a forward evaluation): full model, forward
 # mode 2.83x / 3.21x / 5.21x for 2 / 3 / 4 gains against reverse 4.66x / 4.07x / 4.46x storing
 # steps and 5.92x / 3.72x / 5.57x storing segments; reduced model, forward 1.70x / 1.91x /
 # 2.69x / 3.05x for 2 / 4 / 5 / 6 gains against 2.69x / 2.81x / 3.12x / 3.37x storing steps.
@@ -241,12 +105,12 @@ FORWARD_MAX_GAINS = {"full": 3, "reduced": 6}
 # model where reverse mode stores segments, forward mode would be 1.07x faster)
 
 
-def _auto_mode(model: str, n_gains: int) -> str:
+def auto_mode(model: str, n_gains: int) -> str:
     """``mode="auto"``: the faster mode for ``n_gains`` gains (``FORWARD_MAX_GAINS``)."""
     return "forward" if n_gains <= FORWARD_MAX_GAINS[model] else "reverse"
 
 
-def _checkpoint_for(forward: bool, sampled: bool, model: str, n_rollouts: int, n_steps: int) -> str:
+def checkpoint_for(forward: bool, sampled: bool, model: str, n_rollouts: int, n_steps: int) -> str:
     """``simulate``'s ``checkpoint`` for an optimization's gradients: in reverse mode one state
     per step where that fits (faster; the continuous models only, since the board's state holds
     its buffers too), else one per saved sample; in forward mode the default, since
@@ -260,7 +124,7 @@ def _checkpoint_for(forward: bool, sampled: bool, model: str, n_rollouts: int, n
 _PROGRAMS: dict = {}
 
 
-def _forward_value_and_grad(loss, x, *args):
+def forward_value_and_grad(loss, x, *args):
     """``((value, aux), grad)`` of ``loss(x, *args)`` by forward mode (``jax.jacfwd``)."""
     def f(y):
         v, aux = loss(y, *args)
@@ -270,7 +134,7 @@ def _forward_value_and_grad(loss, x, *args):
     return (v, aux), grad
 
 
-def _forward_value(loss, x, *args):
+def forward_value(loss, x, *args):
     """``loss(x, *args)[0]`` whose reverse-mode rule is the forward-mode gradient.
 
     optax's zoom line search differentiates the ``value_fn`` it is given with
@@ -282,29 +146,30 @@ def _forward_value(loss, x, *args):
         return loss(z, *args)[0]
 
     def f_fwd(z):
-        (v, _), g = _forward_value_and_grad(loss, z, *args)
+        (v, _), g = forward_value_and_grad(loss, z, *args)
         return v, g
 
     f.defvjp(f_fwd, lambda g, ct: (ct * g,))
     return f(x)
 
 
-def _strongly_typed(state):
+def strongly_typed(state):
     """``state`` with its weakly typed leaves made strong. optax's init states hold weakly
     typed scalars that its updates return strongly typed: a jitted step would compile twice,
     once for the first step and once for the rest."""
     return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=jnp.result_type(v)), state)
 
 
-def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=(),
-              checkpoint=True):
+def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha, mode, opt, cost, board=None,
+              key_impl=None, checkpoint=True):
     """``(loss, probe, value_and_grad, step)``, compiled once per structure ``key`` and reused
     by later calls: an optimization rerun with other parameter values, scenario values or
     tracking weights (or resumed from its checkpoint) compiles nothing."""
     if key in _PROGRAMS:
         return _PROGRAMS[key]
     loss = make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
-                     cost=None if isinstance(cost, TrackingCost) else cost, board=board, checkpoint=checkpoint)
+                     cost=None if isinstance(cost, TrackingCost) else cost, board=board, key_impl=key_impl,
+                     checkpoint=checkpoint)
     if mode == "reverse":
         vg = jax.value_and_grad(loss, has_aux=True)
 
@@ -312,10 +177,10 @@ def _programs(key, gains, model, t_final, dt, save_every, aggregate, cvar_alpha,
             return loss(y, *args)[0]
 
     else:
-        vg = functools.partial(_forward_value_and_grad, loss)
+        vg = functools.partial(forward_value_and_grad, loss)
 
         def value_fn(y, *args):
-            return _forward_value(loss, y, *args)
+            return forward_value(loss, y, *args)
 
     value_and_grad = _compile.jit(vg)  # ((objective, aux), gradient) at x
 
@@ -367,9 +232,9 @@ def _check_keys(keys):
     """``((K, n) uint32 key data, the key implementation's name)``, or ``(None, None)``."""
     if keys is None:
         return None, None
-    impl, a = _sampled.key_parts(keys) if hasattr(keys, "dtype") else ("threefry2x32", np.asarray(keys))
+    impl, a = _board.key_parts(keys) if hasattr(keys, "dtype") else ("threefry2x32", np.asarray(keys))
     if a.dtype != np.uint32 or a.ndim != 2 or a.shape[0] < 1 or (impl == "threefry2x32" and a.shape[1] != 2):
-        raise ValueError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
+        raise InputError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
                          f"got an array of {a.dtype} {a.shape}.")
     return a, impl
 
@@ -384,40 +249,40 @@ def _check_scenarios(params: Params, scenarios, gains=()) -> dict:
     if scenarios is None:
         return {}
     if not isinstance(scenarios, dict):
-        raise ValueError(f"scenarios must be a dict {{field: (S,) values}}, got {type(scenarios).__name__}.")
-    _check_names(scenarios.keys(), "scenarios")
+        raise InputError(f"scenarios must be a dict {{field: (S,) values}}, got {type(scenarios).__name__}.")
+    check_names(scenarios.keys(), "scenarios")
     out, sizes = {}, set()
     for k, v in scenarios.items():
         if k in gains:
-            raise ValueError(f"scenarios[{k!r}]: {k} is one of the gains being optimized; it cannot also vary by scenario.")
+            raise InputError(f"scenarios[{k!r}]: {k} is one of the gains being optimized; it cannot also vary by scenario.")
         try:
             a = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"scenarios[{k!r}] must be a 1-D array of numbers, got {v!r}.") from None
+            raise InputError(f"scenarios[{k!r}] must be a 1-D array of numbers, got {v!r}.") from None
         if a.ndim != 1 or a.size == 0:
-            raise ValueError(f"scenarios[{k!r}] must be a non-empty 1-D array, got shape {a.shape}.")
+            raise InputError(f"scenarios[{k!r}] must be a non-empty 1-D array, got shape {a.shape}.")
         params.replace(**{k: a})  # validates every value, naming the field
         out[k] = a
         sizes.add(a.size)
     if len(sizes) > 1:
-        raise ValueError(f"scenarios must all have one length, got lengths {sorted(sizes)}.")
+        raise InputError(f"scenarios must all have one length, got lengths {sorted(sizes)}.")
     return out
 
 
 def _check_bounds(bounds, gains) -> dict:
     if bounds is not None and not isinstance(bounds, dict):
-        raise ValueError(f"bounds must be a dict {{gain: (lo, hi)}}, got {bounds!r}.")
+        raise InputError(f"bounds must be a dict {{gain: (lo, hi)}}, got {bounds!r}.")
     bounds = dict(bounds or {})
-    _check_names(bounds.keys(), "bounds")
+    check_names(bounds.keys(), "bounds")
     for g, b in bounds.items():
         if g not in gains:
-            raise ValueError(f"bounds names {g!r}, which is not among the gains {gains}.")
+            raise InputError(f"bounds names {g!r}, which is not among the gains {gains}.")
         try:
             lo, hi = (float(v) for v in b)
         except (TypeError, ValueError):
-            raise ValueError(f"bounds[{g!r}] must be a pair (lo, hi), got {b!r}.") from None
+            raise InputError(f"bounds[{g!r}] must be a pair (lo, hi), got {b!r}.") from None
         if not (0 < lo <= hi and math.isfinite(hi)):
-            raise ValueError(f"bounds[{g!r}] = ({lo:g}, {hi:g}) must satisfy 0 < lo <= hi < inf "
+            raise InputError(f"bounds[{g!r}] = ({lo:g}, {hi:g}) must satisfy 0 < lo <= hi < inf "
                              "(gains are optimized as logarithms).")
         bounds[g] = (lo, hi)
     return bounds
@@ -434,6 +299,7 @@ def _fingerprint(fn) -> str:
 
 def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode, bounds,
               opt, state_def, board=()) -> str:
+    """The hash a checkpoint file is keyed on: everything that decides the optimization's steps."""
     if isinstance(cost, TrackingCost):
         cost_id = ["tracking_cost"] + [None if v is None else float(v) for v in jax.tree_util.tree_leaves(
             cost, is_leaf=lambda x: x is None)]
@@ -450,6 +316,7 @@ def _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, ag
 
 
 def _load_checkpoint(path, ident, treedef, n_leaves):
+    """A checkpoint file's iterate, optimizer state and histories, if it belongs to ``ident``."""
     why = None
     try:
         with open(path, "rb") as fh, np.load(fh) as z:
@@ -464,10 +331,340 @@ def _load_checkpoint(path, ident, treedef, n_leaves):
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         why = f"it cannot be read ({type(e).__name__}: {e})"
     if why:
-        raise ValueError(f"checkpoint file {path} cannot be resumed: {why}. Delete it, or use another path "
+        raise InputError(f"checkpoint file {path} cannot be resumed: {why}. Delete it, or use another path "
                          "(the CLI: --force) to start over.")
     saved["state"] = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(v) for v in leaves])
     return saved
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizePlan:
+    """An optimization, validated and planned: what ``plan_optimize`` returns and
+    ``optimize_gains`` runs. ``scenarios``: ``{field: (S,) values}`` with every key already
+    crossed in (column ``"_key"``, scenario-major); ``scenario_params``: one ``Params`` per
+    scenario; ``unstable``: scenarios beyond the stability bound at the start (set aside);
+    ``mode``: ``"forward"`` or ``"reverse"``; ``remat``: ``simulate``'s ``checkpoint``."""
+
+    params: Params
+    cost: Any
+    gains: tuple
+    model: str
+    scenarios: dict
+    scenario_params: tuple
+    steps: int
+    t_final: float
+    dt: float
+    save_every: int
+    n_seg: int
+    aggregate: str
+    cvar_alpha: float
+    mode: str
+    remat: str
+    bounds: dict
+    board: Board
+    key_impl: str | None
+    unstable: tuple
+    checkpoint: str | None
+
+    @property
+    def n_scenarios(self) -> int:
+        return len(self.scenario_params)
+
+    @property
+    def sampled(self) -> bool:
+        return _board.asks_for_board(self.model, self.board)
+
+    @property
+    def start_gains(self) -> np.ndarray:
+        return np.array([float(getattr(self.params, g)) for g in self.gains])
+
+    def log_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``: the log-gains' bounds (``-inf``, ``inf`` where none)."""
+        lo = np.array([math.log(self.bounds[g][0]) if g in self.bounds else -np.inf for g in self.gains])
+        hi = np.array([math.log(self.bounds[g][1]) if g in self.bounds else np.inf for g in self.gains])
+        return lo, hi
+
+    def board_items(self) -> tuple:
+        """The board's settings and the key implementation, as plain ``(name, value)`` pairs."""
+        items = tuple(self.board.as_dict().items())
+        return items + ((("key_impl", self.key_impl),) if self.key_impl is not None else ())
+
+    def stability_bounds(self, gvals, idx) -> np.ndarray:
+        """The stability bound of scenarios ``idx`` at gains ``gvals``: one bisection for all of
+        them (``max_stable_dts``), on copies without the constructor's checks (the gains are exp
+        of the iterate; one that over- or underflowed goes through ``replace``, which refuses it)."""
+        gv = np.asarray(gvals, dtype=float)
+        if not np.all(np.isfinite(gv) & (gv > 0)):  # (exp over- or underflowed)
+            self.scenario_params[0].replace(**dict(zip(self.gains, (float(v) for v in gvals))))
+        new = {g: jnp.asarray(float(v), dtype=jnp.result_type(float)) for g, v in zip(self.gains, gvals)}
+        ps = [with_fields(self.scenario_params[i], **new) for i in idx]
+        return max_stable_dts(ps, self.model, "rk4", self.t_final, self.sampled)
+
+    def instability(self, gvals, skip=()) -> str | None:
+        """Why ``dt`` is beyond the stability bound at gains ``gvals`` (the first scenario not in
+        ``skip`` where it is), or ``None``."""
+        idx = [i for i in range(self.n_scenarios) if i not in skip]
+        for i, bound in zip(idx, self.stability_bounds(gvals, idx)):
+            if self.dt > bound:
+                where = f" in scenario {i}" if len(self.scenarios) else ""
+                gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(self.gains, gvals))
+                return f"dt={self.dt:g} s exceeds the stability bound {bound:.4g} s at {gs}{where}"
+        return None
+
+
+def _check_settings(gains: tuple, model, mode, aggregate, steps, cvar_alpha) -> int:
+    check_names(gains, "gains")
+    if not gains or len(set(gains)) != len(gains):
+        raise InputError(f"gains must name distinct fields, got {gains}.")
+    check_choice("model", model, MODELS)
+    check_choice("mode", mode, ("auto", "reverse", "forward"))
+    check_choice("aggregate", aggregate, AGGREGATES)
+    steps = whole_number("steps", steps, 0)
+    if not (0 < float(cvar_alpha) <= 1):
+        raise InputError(f"cvar_alpha must be in (0, 1], got {cvar_alpha!r}.")
+    return steps
+
+
+def _check_window(cost, t_final: float, dt: float, save_every: int, n_seg: int) -> None:
+    if isinstance(cost, TrackingCost):
+        ts = np.arange(n_seg + 1) * save_every * dt
+        if not np.any(np.asarray(cost.window_mask(ts))):
+            raise InputError(f"the cost window t in [{cost.t_start:g}, {cost.t_end if cost.t_end is not None else t_final:g}]"
+                             f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
+
+
+def _scenario_table(params: Params, scenarios: dict, keys, model, dt, t_final, board: Board):
+    """``(scenarios, scenario params, key implementation)``: every scenario with every key,
+    scenario-major, each scenario's noise checked against the board (a sigma may vary by
+    scenario)."""
+    key_data, key_impl = _check_keys(keys)
+    n_scen = _n_scenarios(scenarios)
+    if scenarios:
+        params.replace(**scenarios)  # every scenario at once: the joint checks (a1 a3 > a2^2) too
+    f64 = jnp.result_type(float)
+    scen_params = [with_fields(params, **{k: jnp.asarray(float(v[i]), dtype=f64) for k, v in scenarios.items()})
+                   for i in range(n_scen)]
+    one_key = None if key_data is None else jax.random.wrap_key_data(jnp.asarray(key_data[0]), impl=key_impl)
+    for q in scen_params:
+        _board.plan(q, model, dt, t_final, board, one_key)
+    if key_data is not None:
+        n_k = len(key_data)
+        scen_params = [q for q in scen_params for _ in range(n_k)]
+        scenarios = {k: np.repeat(v, n_k) for k, v in scenarios.items()}
+        scenarios["_key"] = np.tile(key_data, (n_scen, 1))
+    return scenarios, tuple(scen_params), key_impl
+
+
+def _check_checkpoint_path(checkpoint) -> str | None:
+    if checkpoint is None:
+        return None
+    checkpoint = os.fspath(checkpoint)
+    folder = os.path.dirname(os.path.abspath(checkpoint))
+    if os.path.isdir(checkpoint):
+        raise InputError(f"checkpoint={checkpoint!r} is a folder; give a file path such as {checkpoint}/ck.npz.")
+    if not os.path.isdir(folder):
+        raise InputError(f"checkpoint={checkpoint!r}: the folder {folder} does not exist.")
+    return checkpoint
+
+
+def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "reduced", scenarios: dict | None = None,
+                  steps: int = 30, bounds: dict | None = None, t_final: float = 10.0, dt: float | str | None = None,
+                  save_every: int = 10, aggregate: str = "mean", cvar_alpha: float = 0.25, mode: str = "auto",
+                  checkpoint: str | None = None, board: Board | None = None, keys=None) -> OptimizePlan:
+    """Validate an optimization's arguments (those of ``optimize_gains``) and check its start,
+    compiling nothing: every refusal ``optimize_gains`` would make before its first step, as an
+    ``InputError``. Scenarios beyond the stability bound at the start gains are set aside
+    (with a warning); if all are, it is refused."""
+    gains = tuple(gains)
+    steps = _check_settings(gains, model, mode, aggregate, steps, cvar_alpha)
+    check_unbatched(params, "optimize_gains")
+    scenarios = _check_scenarios(params, scenarios, gains)
+    g0 = np.array([float(getattr(params, g)) for g in gains])
+    if np.any(g0 <= 0):
+        raise InputError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
+    bounds = _check_bounds(bounds, gains)
+    board = _board.as_board(board)
+    t_final = seconds("t_final", t_final)
+    dt = resolve_dt(params, model, "rk4", t_final, dt, False, _board.asks_for_board(model, board))
+    t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
+    _check_window(cost, t_final, dt, save_every, n_seg)
+    scenarios, scen_params, key_impl = _scenario_table(params, scenarios, keys, model, dt, t_final, board)
+    mode = auto_mode(model, len(gains)) if mode == "auto" else mode
+    remat = checkpoint_for(mode == "forward", _board.asks_for_board(model, board), model, len(scen_params),
+                           n_seg * save_every)
+    plan = OptimizePlan(params, cost, gains, model, scenarios, scen_params, steps, t_final, dt, save_every, n_seg,
+                        aggregate, float(cvar_alpha), mode, remat, bounds, board, key_impl, (),
+                        _check_checkpoint_path(checkpoint))
+    # Scenarios whose step is already beyond the stability bound at the start cannot be
+    # trusted (they diverge, or oscillate without diverging): they are set aside.
+    unstable = tuple(i for i, bound in enumerate(plan.stability_bounds(g0, range(plan.n_scenarios))) if dt > bound)
+    if len(unstable) == plan.n_scenarios:
+        raise InputError(f"at the start gains {plan.instability(g0)}; give a smaller dt (or dt='auto').")
+    if unstable:
+        warnings.warn(f"optimize_gains: scenario(s) {list(unstable)} set aside: at the start gains dt={dt:g} s is "
+                      "beyond their stability bound.", CfcWarning, stacklevel=3)
+    if model == "full":
+        for q in scen_params:
+            check_workspace(q, t_final)
+    return dataclasses.replace(plan, unstable=unstable)
+
+
+class _Programs:
+    """The compiled programs of one optimization and the arguments they take."""
+
+    def __init__(self, plan: OptimizePlan, optimizer):
+        global _DEFAULT_OPT
+        if optimizer is None:
+            if _DEFAULT_OPT is None:
+                _DEFAULT_OPT = default_optimizer()
+            optimizer = _DEFAULT_OPT  # one object, so that its compiled programs are reused
+        self.opt = optimizer
+        cost = plan.cost
+        scen_j = {k: jnp.asarray(v) for k, v in plan.scenarios.items()}
+        # the weights as arrays of the float type: 1 and 1.0 (weak int, weak float) would be
+        # two programs
+        cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
+                    if isinstance(cost, TrackingCost) else None)
+        cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
+        key = (plan.gains, plan.model, plan.t_final, plan.dt, plan.save_every, plan.aggregate, plan.cvar_alpha,
+               plan.mode, optimizer, cost_key, plan.params.profile, tuple(scen_j), plan.n_scenarios,
+               str(jnp.result_type(float)), plan.board, plan.key_impl, plan.remat)
+        try:
+            self.loss, self.probe, self.value_and_grad, self.step = _programs(
+                key, plan.gains, plan.model, plan.t_final, plan.dt, plan.save_every, plan.aggregate, plan.cvar_alpha,
+                plan.mode, optimizer, cost, plan.board, plan.key_impl, plan.remat)
+        except TypeError as e:  # the compiled programs are cached by structure: the key must hash
+            raise InputError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}"
+                             ) from None
+        self.args = (plan.params, scen_j, cost_arg)
+        n = plan.n_scenarios
+        try:
+            out = jax.eval_shape(lambda x: self.loss(x, jnp.zeros((n,), bool), *self.args), jnp.zeros(len(plan.gains)))
+        except TypeError as e:
+            raise InputError(f"cost must map a Rollout to a scalar: {e}") from None
+        if out[1][1].shape != (n,):
+            raise InputError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
+
+    def evaluate(self, x, exclude):
+        """``(objective, gradient, aggregate over the healthy scenarios)`` at ``x``: the objective
+        is ``+inf`` once a scenario left healthy diverges."""
+        (val, aux), g = self.value_and_grad(x, exclude, *self.args)
+        return val, g, float(aux[0])
+
+
+def _set_aside(plan: OptimizePlan, programs: _Programs, x) -> jax.Array:
+    """The scenarios left out for good: those beyond the stability bound and those that diverge
+    at the start gains (forward runs only, one compiled program)."""
+    exclude = jnp.zeros((plan.n_scenarios,), bool).at[jnp.asarray(plan.unstable, int)].set(True)
+    div0 = np.asarray(programs.probe(x, exclude, *programs.args))
+    if div0.all() or (exclude | div0).all():
+        raise InputError(
+            f"every scenario diverges (or is beyond the stability bound) at the start gains "
+            f"{dict(zip(plan.gains, plan.start_gains.tolist()))} with dt={plan.dt:g} s: nothing to optimize. Start "
+            "from stabilizing gains or give a smaller dt."
+        )
+    newly = div0 & ~np.asarray(exclude)
+    if newly.any():
+        warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(newly).tolist()} set aside: they diverge at the "
+                      "start gains.", CfcWarning, stacklevel=4)
+    return exclude | jnp.asarray(div0)
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Where an optimization stands: the iterate, the optimizer's state, the objective and
+    gradient there, and the histories (the aggregate at each step's start, and its gains)."""
+
+    x: Any
+    state: Any
+    exclude: Any
+    value: Any = None
+    grad: Any = None
+    healthy: float = float("nan")
+    done: int = 0
+    losses: list = dataclasses.field(default_factory=list)
+    history: list = dataclasses.field(default_factory=list)
+
+    def save(self, path: str, ident: str, n_gains: int) -> None:
+        """Everything a resumed run needs to take the same steps, written atomically."""
+        flat = jax.tree_util.tree_leaves(self.state)
+        write_npz(path, identity_sha256=np.array(ident), step=np.array(self.done), x=np.asarray(self.x),
+                  exclude=np.asarray(self.exclude), losses=np.asarray(self.losses, dtype=float),
+                  gain_history=np.asarray(self.history, dtype=float).reshape(len(self.history), n_gains),
+                  value=np.asarray(self.value), grad=np.asarray(self.grad), healthy=np.array(self.healthy),
+                  **{f"state_{i}": np.asarray(v) for i, v in enumerate(flat)})
+
+
+def _start(plan: OptimizePlan, programs: _Programs) -> tuple[_Progress, str]:
+    """The first iterate (or the checkpoint's), and the identity a checkpoint is keyed on."""
+    lo, hi = plan.log_bounds()
+    x = jnp.clip(jnp.log(jnp.asarray(plan.start_gains)), jnp.asarray(lo), jnp.asarray(hi))
+    state = strongly_typed(programs.opt.init(x))
+    run = _Progress(x, state, _set_aside(plan, programs, x))
+    leaves, treedef = jax.tree_util.tree_flatten(state)
+    ident = _identity(plan.params, plan.cost, plan.gains, plan.model, plan.scenarios, plan.t_final, plan.dt,
+                      plan.save_every, plan.aggregate, plan.cvar_alpha, plan.mode, plan.bounds, programs.opt,
+                      str(treedef), plan.board_items())
+    if plan.checkpoint is not None and os.path.exists(plan.checkpoint):
+        saved = _load_checkpoint(plan.checkpoint, ident, treedef, len(leaves))
+        if saved["step"] > plan.steps:
+            raise InputError(f"checkpoint file {plan.checkpoint} holds {saved['step']} steps, more than "
+                             f"steps={plan.steps}.")
+        run = _Progress(jnp.asarray(saved["x"]), saved["state"], jnp.asarray(saved["exclude"]),
+                        jnp.asarray(saved["value"]), jnp.asarray(saved["grad"]), float(saved["healthy"]),
+                        saved["step"], saved["losses"], saved["hist"])
+    if not run.done:
+        run.value, run.grad, run.healthy = programs.evaluate(run.x, run.exclude)
+    return run, ident
+
+
+def _take_step(plan: OptimizePlan, programs: _Programs, run: _Progress, k: int) -> str | None:
+    """Step ``k``: the update, the bound checks, the objective and gradient at the new iterate.
+    Returns why the optimization stops there (the iterate is then kept), or ``None``."""
+    lo, hi = plan.log_bounds()
+    x_prev = run.x
+    x, state, clipped = programs.step(run.x, run.state, run.value, run.grad, run.exclude, *programs.args,
+                                      jnp.asarray(lo), jnp.asarray(hi))
+    gd_prev, gd_new = np.exp(np.asarray(x_prev)), np.exp(np.asarray(x))
+    if not np.all(np.isfinite(gd_new)):
+        stopped = f"the optimizer produced a non-finite update at step {k + 1}"
+    else:
+        stopped = plan.instability(gd_new, skip=np.flatnonzero(np.asarray(run.exclude)).tolist())
+    if stopped:
+        warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}; the gains of step {k} are kept.",
+                      CfcWarning, stacklevel=3)
+        return stopped
+    run.x, run.state, run.done = x, state, k + 1
+    run.losses.append(run.healthy)
+    run.history.append(gd_prev)
+    reused = _from_line_search(state, clipped)
+    if reused is not None:  # finite: no scenario left healthy diverged, objective == aggregate
+        (run.value, run.grad), run.healthy = reused, float(reused[0])
+    else:
+        run.value, run.grad, run.healthy = programs.evaluate(x, run.exclude)
+    return None
+
+
+def _result(plan: OptimizePlan, programs: _Programs, run: _Progress, resumed: int, stopped, wall: float):
+    # the final point: its aggregate, scenario losses and gradient
+    (_, (val, sc_losses, div)), g = programs.value_and_grad(run.x, run.exclude, *programs.args)
+    final = dict(zip(plan.gains, np.exp(np.asarray(run.x)).tolist()))
+    return OptimizeResult(
+        params=plan.params.replace(**final),
+        gains=final,
+        loss=float(val),
+        loss_history=np.array(run.losses),
+        gain_history={n: np.array([h[i] for h in run.history]) for i, n in enumerate(plan.gains)},
+        grad_norm=float(jnp.linalg.norm(g)),
+        scenario_losses=np.asarray(sc_losses),
+        diverged=np.asarray(div),
+        wall_s=wall,
+        info=dict(model=plan.model, dt=plan.dt, t_final=plan.t_final, save_every=plan.save_every, steps=plan.steps,
+                  mode=plan.mode, reverse_checkpoint=plan.remat if plan.mode == "reverse" else None,
+                  aggregate=plan.aggregate, gains=plan.gains, jax=jax.__version__, resumed_from_step=resumed,
+                  steps_done=len(run.losses), stopped=stopped, excluded_at_start=np.asarray(run.exclude).tolist(),
+                  code=code_version()),
+    )
 
 
 def optimize_gains(
@@ -488,11 +685,8 @@ def optimize_gains(
     progress: bool | None = None,
     callback: Callable[[int, float, dict], Any] | None = None,
     checkpoint: str | None = None,
-    control_period: float | None = None,
-    sensor_period: float | None = None,
-    delay: int = 0,
+    board: Board | None = None,
     keys=None,
-    _plan_only: bool = False,
 ) -> OptimizeResult:
     """Minimize ``cost(simulate(params with gains))`` over ``gains`` by gradient descent.
 
@@ -525,7 +719,7 @@ def optimize_gains(
         line search then runs in forward mode too), or ``"auto"`` (default): forward for up
         to ``FORWARD_MAX_GAINS`` gains (full model: 3, reduced model: 6), reverse beyond,
         as measured (B 256 scenarios, 2000 steps,
-        f64; ``benchmarks/gradients.py --shared-gains``, BENCHMARKS.md seventh session): full
+        f64; ``benchmarks/gradients.py --shared-gains``): full
         model, 2 gains, forward mode 2.8x a rollout against 4.7x for reverse. ``info["mode"]``
         records the mode used. Reverse mode stores one state per step where that fits in
         memory (``simulate``'s ``checkpoint="steps"``, ``reverse_checkpoint``; continuous
@@ -542,354 +736,33 @@ def optimize_gains(
         weights or cost code, optimizer kind, package code) or a damaged one is refused,
         naming it. Not detected: another optimizer of the same kind with other
         hyperparameters (an optax closure has no stable identity): use a new path.
-      control_period, sensor_period, delay: the sampled controller, as in ``simulate``
-        (full model).
+      board: the controller on a board (``cfc_jax.Board``), as in ``simulate`` (full model).
       keys: ``(K,)`` ``jax.random`` keys (or raw key data ``(K, 2)``) for the measurement
         noise (``sigma_F``, ``sigma_q``): every scenario runs with each key, and the loss
         aggregates the ``S x K`` runs (``"mean"``: the expected cost over the noise, estimated
         on fixed keys, so that the gradient is that of one deterministic function).
         ``scenario_losses`` and ``diverged`` are then ``(S x K,)``, scenario-major.
     """
-    gains = tuple(gains)
-    _check_names(gains, "gains")
-    if not gains or len(set(gains)) != len(gains):
-        raise ValueError(f"gains must name distinct fields, got {gains}.")
-    check_choice("model", model, MODELS)
-    check_choice("mode", mode, ("auto", "reverse", "forward"))
-    check_choice("aggregate", aggregate, AGGREGATES)
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-        raise ValueError(f"steps must be a whole number >= 0, got {steps!r}.")
-    if not (0 < float(cvar_alpha) <= 1):
-        raise ValueError(f"cvar_alpha must be in (0, 1], got {cvar_alpha!r}.")
-    check_unbatched(params, "optimize_gains")
-    scenarios = _check_scenarios(params, scenarios, gains)
-    g0 = np.array([float(getattr(params, g)) for g in gains])
-    if np.any(g0 <= 0):
-        raise ValueError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
-    bounds = _check_bounds(bounds, gains)
-    t_final = seconds("t_final", t_final)
-    sampled = _sampled.asks_for_board(model, control_period, sensor_period)
-    dt = resolve_dt(params, model, "rk4", t_final, dt, False, sampled)
-    t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
-    if isinstance(cost, TrackingCost):
-        ts = np.arange(n_seg + 1) * save_every * dt
-        if not np.any(np.asarray(cost.window_mask(ts))):
-            raise ValueError(f"the cost window t in [{cost.t_start:g}, {cost.t_end if cost.t_end is not None else t_final:g}]"
-                             f" s holds no saved sample of the run (0 to {ts[-1]:g} s, every {save_every * dt:g} s).")
-    board = tuple((k, v) for k, v in (("control_period", control_period), ("sensor_period", sensor_period),
-                                      ("delay", delay)) if v is not None and (k != "delay" or v != 0))
-    key_data, key_impl = _check_keys(keys)
-    if key_impl is not None:
-        board = board + (("key_impl", key_impl),)
-    n_scen = _n_scenarios(scenarios)
-    if scenarios:
-        params.replace(**scenarios)  # every scenario at once: the joint checks (a1 a3 > a2^2) too
-    f64 = jnp.result_type(float)
-    scen_params = [with_fields(params, **{k: jnp.asarray(float(v[i]), dtype=f64) for k, v in scenarios.items()})
-                   for i in range(n_scen)]
-    one_key = None if key_data is None else jax.random.wrap_key_data(jnp.asarray(key_data[0]), impl=key_impl)
-    for q in scen_params:  # each scenario's noise too (a sigma may vary by scenario)
-        _sampled.plan(q, model, dt, t_final, control_period, sensor_period, delay, one_key)
-    if key_data is not None:
-        # every scenario with every key, scenario-major
-        n_k = len(key_data)
-        scen_params = [q for q in scen_params for _ in range(n_k)]
-        scenarios = {k: np.repeat(v, n_k) for k, v in scenarios.items()}
-        scenarios["_key"] = np.tile(key_data, (n_scen, 1))
-        n_scen *= n_k
-
-    def bounds_at(gvals, idx):
-        # the stability bound of scenarios idx at gains gvals: one bisection for all of them
-        # (max_stable_dts), on copies without the constructor's checks (the gains are exp of the
-        # iterate; one that over- or underflowed goes through replace, which refuses it as before)
-        gv = np.asarray(gvals, dtype=float)
-        if not np.all(np.isfinite(gv) & (gv > 0)):  # (exp over- or underflowed)
-            scen_params[0].replace(**dict(zip(gains, (float(v) for v in gvals))))
-        new = {g: jnp.asarray(float(v), dtype=f64) for g, v in zip(gains, gvals)}
-        return max_stable_dts([with_fields(scen_params[i], **new) for i in idx], model, "rk4", t_final, sampled)
-
-    def check_stable(gvals, skip=()) -> str | None:
-        idx = [i for i in range(len(scen_params)) if i not in skip]
-        for i, bound in zip(idx, bounds_at(gvals, idx)):
-            if dt > bound:  # the first scenario beyond its bound
-                where = f" in scenario {i}" if scenarios else ""
-                gs = ", ".join(f"{g}={v:.5g}" for g, v in zip(gains, gvals))
-                return f"dt={dt:g} s exceeds the stability bound {bound:.4g} s at {gs}{where}"
-        return None
-
-    # Scenarios whose step is already beyond the stability bound at the start cannot be
-    # trusted (they diverge, or oscillate without diverging): they are set aside.
-    unstable0 = [i for i, bound in enumerate(bounds_at(g0, range(n_scen))) if dt > bound]
-    if len(unstable0) == n_scen:
-        raise ValueError(f"at the start gains {check_stable(g0)}; give a smaller dt (or dt='auto').")
-    if unstable0:
-        warnings.warn(f"optimize_gains: scenario(s) {unstable0} set aside: at the start gains dt={dt:g} s is beyond "
-                      "their stability bound.", CfcWarning, stacklevel=2)
-    if model == "full":
-        for q in scen_params:
-            check_workspace(q, t_final)
-    if checkpoint is not None:
-        checkpoint = os.fspath(checkpoint)
-        folder = os.path.dirname(os.path.abspath(checkpoint))
-        if os.path.isdir(checkpoint):
-            raise ValueError(f"checkpoint={checkpoint!r} is a folder; give a file path such as {checkpoint}/ck.npz.")
-        if not os.path.isdir(folder):
-            raise ValueError(f"checkpoint={checkpoint!r}: the folder {folder} does not exist.")
-    if _plan_only:  # every check that needs no compilation passed
-        return None
-    lo = np.array([math.log(bounds[g][0]) if g in bounds else -np.inf for g in gains])
-    hi = np.array([math.log(bounds[g][1]) if g in bounds else np.inf for g in gains])
-    global _DEFAULT_OPT
-    if optimizer is None:
-        if _DEFAULT_OPT is None:
-            _DEFAULT_OPT = default_optimizer()
-        optimizer = _DEFAULT_OPT  # one object, so that its compiled programs are reused
-    opt = optimizer
-    scen_j = {k: jnp.asarray(v) for k, v in scenarios.items()}
-    # the weights as arrays of the float type: 1 and 1.0 (weak int, weak float) would be
-    # two programs
-    cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
-                if isinstance(cost, TrackingCost) else None)
-    cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
-    if mode == "auto":
-        mode = _auto_mode(model, len(gains))
-    remat = _checkpoint_for(mode == "forward", sampled, model, n_scen, n_seg * save_every)
-    key = (gains, model, t_final, dt, save_every, aggregate, float(cvar_alpha), mode, opt, cost_key, params.profile,
-           tuple(scen_j), n_scen, str(jnp.result_type(float)), board, remat)
-    try:
-        loss, probe, value_and_grad, step = _programs(key, gains, model, t_final, dt, save_every, aggregate,
-                                                      cvar_alpha, mode, opt, cost, board, remat)
-    except TypeError as e:  # the compiled programs are cached by structure: the key must hash
-        raise ValueError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}") from None
-    args = (params, scen_j, cost_arg)
-    try:
-        out = jax.eval_shape(lambda x: loss(x, jnp.zeros((n_scen,), bool), *args), jnp.zeros(len(gains)))
-    except TypeError as e:
-        raise ValueError(f"cost must map a Rollout to a scalar: {e}") from None
-    if out[1][1].shape != (n_scen,):
-        raise ValueError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
-    lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
-
-    x = jnp.clip(jnp.log(jnp.asarray(g0)), lo_j, hi_j)
-    state = _strongly_typed(opt.init(x))
-    exclude = jnp.zeros((n_scen,), bool).at[jnp.asarray(unstable0, int)].set(True)
-    # Before any optimizer work: the scenarios that diverge at the start are set aside
-    # for good (forward runs only, one compiled program).
-    div0 = np.asarray(probe(x, exclude, *args))
-    if div0.all() or (exclude | div0).all():
-        raise ValueError(
-            f"every scenario diverges (or is beyond the stability bound) at the start gains "
-            f"{dict(zip(gains, g0.tolist()))} with dt={dt:g} s: nothing to optimize. Start from stabilizing gains "
-            "or give a smaller dt."
-        )
-    newly = div0 & ~np.asarray(exclude)
-    if newly.any():
-        warnings.warn(f"optimize_gains: scenario(s) {np.flatnonzero(newly).tolist()} set aside: they diverge at the "
-                      "start gains.", CfcWarning, stacklevel=2)
-    exclude = exclude | jnp.asarray(div0)
-    leaves, treedef = jax.tree_util.tree_flatten(state)
-    ident = _identity(params, cost, gains, model, scenarios, t_final, dt, save_every, aggregate, cvar_alpha, mode,
-                      bounds, opt, str(treedef), board)
-    losses, hist = [], []  # the aggregate over healthy scenarios at each step's start, and its gains
-    done = 0
-    if checkpoint is not None and os.path.exists(checkpoint):
-        saved = _load_checkpoint(checkpoint, ident, treedef, len(leaves))
-        x, state, exclude = jnp.asarray(saved["x"]), saved["state"], jnp.asarray(saved["exclude"])
-        done, losses, hist = saved["step"], saved["losses"], saved["hist"]
-        if done > steps:
-            raise ValueError(f"checkpoint file {checkpoint} holds {done} steps, more than steps={steps}.")
-    def evaluate(x):
-        # the objective (+inf once a scenario left healthy diverges), its gradient, and the
-        # aggregate over the healthy scenarios
-        (val, aux), g = value_and_grad(x, exclude, *args)
-        return val, g, float(aux[0])
-
-    if done:
-        val, g, healthy = jnp.asarray(saved["value"]), jnp.asarray(saved["grad"]), float(saved["healthy"])
-    else:
-        val, g, healthy = evaluate(x)
-    bar = Progress(steps, progress, "optimize", "steps")
-    bar.update(done, skipped=True)
+    plan = plan_optimize(params, cost, gains, model, scenarios, steps, bounds, t_final, dt, save_every, aggregate,
+                         cvar_alpha, mode, checkpoint, board, keys)
+    programs = _Programs(plan, optimizer)
+    run, ident = _start(plan, programs)
+    resumed = run.done
+    bar = Progress(plan.steps, progress, "optimize", "steps")
+    bar.update(resumed, skipped=True)
     stopped = None
     t0 = time.perf_counter()
-    for k in range(done, int(steps)):
-        x_prev = x
-        x, state, clipped = step(x, state, val, g, exclude, *args, lo_j, hi_j)
-        gd_prev = np.exp(np.asarray(x_prev))
-        gd_new = np.exp(np.asarray(x))
-        if not np.all(np.isfinite(gd_new)):
-            stopped = f"the optimizer produced a non-finite update at step {k + 1}"
-        else:
-            stopped = check_stable(gd_new, skip=np.flatnonzero(np.asarray(exclude)).tolist())
+    for k in range(resumed, plan.steps):
+        stopped = _take_step(plan, programs, run, k)
         if stopped:
-            x = x_prev
-            warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}; the gains of step {k} are kept.",
-                          CfcWarning, stacklevel=2)
             break
-        losses.append(healthy)
-        hist.append(gd_prev)
-        reused = _from_line_search(state, clipped)
-        if reused is not None:  # finite: no scenario left healthy diverged, objective == aggregate
-            (val, g), healthy = reused, float(reused[0])
-        else:
-            val, g, healthy = evaluate(x)
-        if checkpoint is not None:
+        if plan.checkpoint is not None:
             # with the objective and gradient at x, so that a resumed run takes the same steps
-            flat = jax.tree_util.tree_leaves(state)
-            write_npz(checkpoint, identity_sha256=np.array(ident), step=np.array(k + 1), x=np.asarray(x),
-                      exclude=np.asarray(exclude), losses=np.asarray(losses, dtype=float),
-                      gain_history=np.asarray(hist, dtype=float).reshape(len(hist), len(gains)),
-                      value=np.asarray(val), grad=np.asarray(g), healthy=np.array(healthy),
-                      **{f"state_{i}": np.asarray(v) for i, v in enumerate(flat)})
-        bar.update(k + 1, extra=f"loss {losses[-1]:.6g}  " + " ".join(f"{n}={v:.5g}" for n, v in zip(gains, gd_new)))
+            run.save(plan.checkpoint, ident, len(plan.gains))
+        gd_new = np.exp(np.asarray(run.x))
+        bar.update(k + 1, extra=f"loss {run.losses[-1]:.6g}  " + " ".join(
+            f"{n}={v:.5g}" for n, v in zip(plan.gains, gd_new)))
         if callback is not None:
-            callback(k, losses[-1], dict(zip(gains, gd_new.tolist())))
+            callback(k, run.losses[-1], dict(zip(plan.gains, gd_new.tolist())))
     bar.close()
-    # the final point: its aggregate, scenario losses and gradient
-    (_, (val, sc_losses, div)), g = value_and_grad(x, exclude, *args)
-    wall = time.perf_counter() - t0
-    final = dict(zip(gains, np.exp(np.asarray(x)).tolist()))
-    return OptimizeResult(
-        params=params.replace(**final),
-        gains=final,
-        loss=float(val),
-        loss_history=np.array(losses),
-        gain_history={n: np.array([h[i] for h in hist]) for i, n in enumerate(gains)},
-        grad_norm=float(jnp.linalg.norm(g)),
-        scenario_losses=np.asarray(sc_losses),
-        diverged=np.asarray(div),
-        wall_s=wall,
-        info=dict(model=model, dt=dt, t_final=t_final, save_every=save_every, steps=steps, mode=mode,
-                  reverse_checkpoint=remat if mode == "reverse" else None,
-                  aggregate=aggregate, gains=gains, jax=jax.__version__, resumed_from_step=done,
-                  steps_done=len(losses), stopped=stopped, excluded_at_start=np.asarray(exclude).tolist(),
-                  code=code_version()),
-    )
-
-
-@dataclasses.dataclass(frozen=True)
-class ParetoFront:
-    """Optimized gains and the resulting errors for each weight ratio ``w_xi / w_F``.
-
-    ``ratios`` ``(R,)`` [N^2/m^2]; ``gains`` ``{name: (R,)}``; ``F_err`` and ``xi`` ``(R,)``:
-    root-mean-square force error [N] and position error [m] over the cost window at
-    the optimized gains; ``loss_history`` ``(steps, R)``.
-    """
-
-    ratios: np.ndarray
-    gains: dict
-    F_err: np.ndarray
-    xi: np.ndarray
-    loss_history: np.ndarray
-    wall_s: float
-
-
-_PARETO: dict = {}
-
-
-def _pareto_programs(key):
-    """``(optimizer, step, errors)`` of ``pareto_front``, built once per structure ``key``
-    ``(gains, model, t_final, dt, save_every, t_start, t_end, remat, forward)``: the
-    parameters and ratios are arguments, so a front for other parameter values or ratios
-    (of the same count) compiles nothing."""
-    if key in _PARETO:
-        return _PARETO[key]
-    gains, model, t_final, dt, save_every, t_start, t_end, remat, forward = key
-    opt = default_optimizer()
-
-    def run_one(log_g, params):
-        q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})
-        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                        checkpoint=remat)
-
-    def loss(log_g, ratio, params):
-        r = run_one(log_g, params)
-        return jnp.where(r.diverged, jnp.inf, tracking_cost(1.0, ratio, t_start=t_start, t_end=t_end)(r))
-
-    def loss_aux(log_g, ratio, params):
-        return loss(log_g, ratio, params), None
-
-    def step(x, state, ratio, params):
-        if forward:
-            (val, _), g = _forward_value_and_grad(loss_aux, x, ratio, params)
-            value_fn = lambda y: _forward_value(loss_aux, y, ratio, params)  # noqa: E731
-        else:
-            val, g = jax.value_and_grad(loss)(x, ratio, params)
-            value_fn = lambda y: loss(y, ratio, params)  # noqa: E731
-        with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, x, value=val, grad=g, value_fn=value_fn)
-        return optax.apply_updates(x, updates), state, val
-
-    def errors(log_g, params):
-        r = run_one(log_g, params)
-        m = r.t >= t_start
-        if t_end is not None:
-            m = m & (r.t <= t_end)
-        n = jnp.maximum(jnp.sum(m.astype(r.xi.dtype)), 1.0)
-        return (jnp.sqrt(jnp.sum(jnp.where(m, r.F_err**2, 0.0)) / n),
-                jnp.sqrt(jnp.sum(jnp.where(m, r.xi**2, 0.0)) / n))
-
-    _PARETO[key] = (opt, _compile.jit(jax.vmap(step, in_axes=(0, 0, 0, None))),
-                    _compile.jit(jax.vmap(errors, in_axes=(0, None))))
-    return _PARETO[key]
-
-
-def pareto_front(
-    params: Params,
-    ratios,
-    gains=("k_k",),
-    model: str = "reduced",
-    steps: int = 30,
-    t_start: float = 0.0,
-    t_end: float | None = None,
-    t_final: float = 10.0,
-    dt: float | None = None,
-    save_every: int = 10,
-) -> ParetoFront:
-    """Optimize the gains for every ratio ``w_xi / w_F`` at once (``vmap`` over the whole
-    optimization) with ``tracking_cost(1, ratio, t_start=..., t_end=...)``.
-
-    Returns the optimized gains per ratio and the (force error, position error) pairs
-    they give: the simulated counterpart of Fig 7's trade-off. Gradients (line search
-    included) in forward mode for up to ``FORWARD_MAX_GAINS[model]`` gains, as
-    ``optimize_gains``' ``mode="auto"``; reverse mode beyond, storing what
-    ``reverse_checkpoint`` chooses.
-    """
-    gains = tuple(gains)
-    _check_names(gains, "gains")
-    check_choice("model", model, MODELS)
-    check_unbatched(params, "pareto_front")
-    dt = resolve_dt(params, model, "rk4", t_final, dt, True)
-    t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
-    r_np = np.asarray(ratios, dtype=float)
-    if r_np.ndim != 1 or r_np.size == 0 or not np.all(np.isfinite(r_np)) or np.any(r_np <= 0):
-        raise ValueError(f"ratios must be a non-empty 1-D array of positive weights w_xi / w_F, got {ratios!r}.")
-    window = tracking_cost(1.0, 1.0, t_start=t_start, t_end=t_end)
-    if not np.any(np.asarray(window.window_mask(np.arange(n_seg + 1) * save_every * dt))):
-        raise ValueError(f"the cost window t in [{t_start:g}, {t_end if t_end is not None else t_final:g}] s holds no "
-                         f"saved sample of the run (0 to {n_seg * save_every * dt:g} s).")
-    ratios = jnp.asarray(r_np)
-    # what simulate checks on concrete parameters, here, where they still are (inside the
-    # programs they are arguments): noise is refused, the reduced model's limits are warned of
-    _sampled.plan(params, model, dt, t_final)
-    warn_reduced_limits(params, model)
-    g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
-    forward = _auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
-    remat = _checkpoint_for(forward, False, model, ratios.shape[0], n_seg * save_every)
-    opt, batched, errors = _pareto_programs((gains, model, t_final, dt, save_every, t_start, t_end, remat, forward))
-    x = jnp.broadcast_to(g0, (ratios.shape[0], g0.shape[0]))
-    state = _strongly_typed(jax.vmap(opt.init)(x))
-    t0 = time.perf_counter()
-    hist = []
-    for _ in range(int(steps)):
-        x, state, val = batched(x, state, ratios, params)
-        hist.append(np.asarray(val))
-    F, X = errors(x, params)
-    return ParetoFront(
-        ratios=np.asarray(ratios),
-        gains={g: np.exp(np.asarray(x[:, i])) for i, g in enumerate(gains)},
-        F_err=np.asarray(F),
-        xi=np.asarray(X),
-        loss_history=np.array(hist),
-        wall_s=time.perf_counter() - t0,
-    )
+    return _result(plan, programs, run, resumed, stopped, time.perf_counter() - t0)

@@ -20,12 +20,13 @@ Sign conventions (docs/model_notes.md section 1, written down once here):
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ._checks import InputError, is_concrete, suggest
 
 PROFILES = ("step", "uniform", "cavity", "ramp", "sine")
 
@@ -84,24 +85,6 @@ GRAVITY = 9.81
 ARRAY_FIELDS: tuple[str, ...] = tuple(_FIELDS)
 UNITS: dict[str, str] = {k: u for k, (u, _) in _FIELDS.items()}
 FIELDS: tuple[str, ...] = ARRAY_FIELDS + ("profile",)
-
-
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def suggest(name: str, choices=FIELDS) -> str:
-    choices = tuple(choices)
-    folded = [c for c in choices if c.lower() == str(name).lower()]
-    close = folded or difflib.get_close_matches(str(name), choices, n=3, cutoff=0.5)
-    return f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-
-
-def check_choice(what: str, value, choices) -> None:
-    """``ValueError`` naming ``what`` unless ``value`` is one of ``choices`` (names exact, case included)."""
-    choices = tuple(choices)
-    if not isinstance(value, str) or value not in choices:
-        raise ValueError(f"{what} must be one of {choices}, got {value!r}." + suggest(str(value), choices))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,20 +176,20 @@ class Params:
 
     def __post_init__(self):
         if self.profile not in PROFILES:
-            raise ValueError(
+            raise InputError(
                 f"profile={self.profile!r} is not one of {PROFILES}." + suggest(str(self.profile), PROFILES)
             )
         for name in ARRAY_FIELDS:
             value = getattr(self, name)
             if isinstance(value, (bool, str)) or value is None:
-                raise ValueError(f"Params.{name} must be a number or an array, got {value!r}.")
-            if _is_concrete(value):
+                raise InputError(f"Params.{name} must be a number or an array, got {value!r}.")
+            if is_concrete(value):
                 try:
                     arr = np.asarray(value, dtype=float)
                 except (TypeError, ValueError):
-                    raise ValueError(f"Params.{name} must be a number or an array, got {value!r}.") from None
+                    raise InputError(f"Params.{name} must be a number or an array, got {value!r}.") from None
                 if arr.size == 0:
-                    raise ValueError(f"Params.{name} is an empty array; give a number or a non-empty array.")
+                    raise InputError(f"Params.{name} is an empty array; give a number or a non-empty array.")
                 _check(name, arr)
                 value = jnp.asarray(value, dtype=jnp.result_type(float))
             object.__setattr__(self, name, value)
@@ -215,7 +198,7 @@ class Params:
             np.broadcast_shapes(*shapes.values())
         except ValueError:
             batched = {k: s for k, s in shapes.items() if s != ()}
-            raise ValueError(
+            raise InputError(
                 "Params fields have shapes that do not broadcast together: "
                 + ", ".join(f"{k} {s}" for k, s in batched.items()) + "."
             ) from None
@@ -225,7 +208,7 @@ class Params:
         """A copy with ``fields`` changed (validated like the constructor)."""
         unknown = [k for k in fields if k not in FIELDS]
         if unknown:
-            raise ValueError(f"Params has no field {unknown[0]!r}." + suggest(unknown[0]))
+            raise InputError(f"Params has no field {unknown[0]!r}." + suggest(unknown[0], FIELDS))
         return dataclasses.replace(self, **fields)
 
     def as_dict(self) -> dict[str, Any]:
@@ -235,14 +218,14 @@ class Params:
 def _check(name: str, arr: np.ndarray) -> None:
     unit, rule = _FIELDS[name]
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Params.{name} must be finite, got {arr}.")
+        raise InputError(f"Params.{name} must be finite, got {arr}.")
     if rule == "pos" and not np.all(arr > 0):
         why = " (eq 53 divides by it)" if name == "k_c" else ""
-        raise ValueError(f"Params.{name} [{unit}] must be > 0{why}, got {arr}.")
+        raise InputError(f"Params.{name} [{unit}] must be > 0{why}, got {arr}.")
     if rule == "nonneg" and not np.all(arr >= 0):
-        raise ValueError(f"Params.{name} [{unit}] must be >= 0, got {arr}.")
+        raise InputError(f"Params.{name} [{unit}] must be >= 0, got {arr}.")
     if rule == "gt-1" and not np.all(arr > -1):
-        raise ValueError(f"Params.{name} [{unit}] must be > -1 (a relative error; -1 would make the estimate 0), got {arr}.")
+        raise InputError(f"Params.{name} [{unit}] must be > -1 (a relative error; -1 would make the estimate 0), got {arr}.")
 
 
 def with_fields(p: Params, **fields) -> Params:
@@ -268,9 +251,9 @@ def check_values(p: Params, **fields) -> None:
 
 def _check_joint(p: Params) -> None:
     a1, a2, a3 = p.a1, p.a2, p.a3
-    if all(_is_concrete(v) for v in (a1, a2, a3)):
+    if all(is_concrete(v) for v in (a1, a2, a3)):
         if not np.all(np.asarray(a1) * np.asarray(a3) > np.asarray(a2) ** 2):
-            raise ValueError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
+            raise InputError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
 
 
 def _flatten_with_keys(p: Params):
@@ -278,8 +261,10 @@ def _flatten_with_keys(p: Params):
     return children, p.profile
 
 
-def _unflatten(profile: str, children) -> Params:
-    # Bypass __init__: JAX rebuilds pytrees with tracers, None or in_axes ints as leaves.
+def from_leaves(profile: str, children) -> Params:
+    """A ``Params`` of the leaves ``children`` (in ``ARRAY_FIELDS`` order), without the
+    constructor's checks: JAX rebuilds pytrees with tracers, ``None`` or ``in_axes`` ints as
+    leaves, and a sweep builds its combinations from values it has validated already."""
     p = object.__new__(Params)
     for k, v in zip(ARRAY_FIELDS, children):
         object.__setattr__(p, k, v)
@@ -288,7 +273,7 @@ def _unflatten(profile: str, children) -> Params:
 
 
 jax.tree_util.register_pytree_with_keys(
-    Params, _flatten_with_keys, _unflatten, lambda p: (tuple(getattr(p, k) for k in ARRAY_FIELDS), p.profile)
+    Params, _flatten_with_keys, from_leaves, lambda p: (tuple(getattr(p, k) for k in ARRAY_FIELDS), p.profile)
 )
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from ._io import atomic_write
+
 # A bare Figure (no pyplot): drawing here never switches the caller's backend (a
 # notebook keeps its own) and needs no display; Figure.savefig renders with Agg.
 
@@ -61,7 +63,5 @@ def fig14(full, reduced=None, path=None, title="Section 5.2: combined force cont
         ax.set_xlabel("t [s]")
     fig.suptitle(title)
     if path is not None:
-        from ._io import atomic_write
-
         atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
     return fig

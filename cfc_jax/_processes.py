@@ -26,8 +26,15 @@ of the same command (with any number of processes) computes only the missing chu
 from __future__ import annotations
 
 import hashlib
+import os
+import sys
 
+import jax
 import numpy as np
+from jax.experimental import multihost_utils
+
+from ._checks import InputError
+from ._compile import use_host_devices, use_loop_kernels
 
 
 def start_processes(coordinator: str | None = None, num_processes: int | None = None,
@@ -40,11 +47,6 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
     ``timeout`` [s]: how long JAX waits for every process to join (its
     ``initialization_timeout``); past it, JAX aborts the process (a C++ fatal error, not an
     exception). Two processes given the same id abort the same way."""
-    import jax
-
-    from ._compile import use_loop_kernels
-    from ._sweep import use_host_devices
-
     use_loop_kernels()
     if host_devices is not None:
         use_host_devices(int(host_devices))
@@ -52,10 +54,10 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
         # processes exchange results through CPU collectives; gloo ships with jaxlib
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if (coordinator is None) != (num_processes is None) or (coordinator is None) != (process_id is None):
-        raise ValueError("give the coordinator (HOST:PORT), the number of processes and this process's id "
+        raise InputError("give the coordinator (HOST:PORT), the number of processes and this process's id "
                          "together, or none of them (a cluster launcher's environment).")
     if num_processes is not None and not 0 <= int(process_id) < int(num_processes):
-        raise ValueError(f"process_id must be in 0 .. {int(num_processes) - 1}, got {process_id}.")
+        raise InputError(f"process_id must be in 0 .. {int(num_processes) - 1}, got {process_id}.")
     jax.distributed.initialize(coordinator, None if num_processes is None else int(num_processes),
                                None if process_id is None else int(process_id),
                                initialization_timeout=max(1, int(round(timeout))))
@@ -63,8 +65,6 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
 
 def rank() -> tuple[int, int]:
     """``(process index, process count)``."""
-    import jax
-
     return jax.process_index(), jax.process_count()
 
 
@@ -76,11 +76,6 @@ def _gather(block: np.ndarray, broadcast: bool = False) -> np.ndarray:
     """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index; or,
     with ``broadcast``, process 0's ``block`` (a sum with the others' zeros: exact for the
     integers moved here, and one copy of the memory, not ``n_proc``)."""
-    import os
-    import sys
-
-    from jax.experimental import multihost_utils
-
     # gloo announces its first connection on stdout; stdout is the CLI's summary (--json)
     sys.stdout.flush()
     saved = os.dup(1)
@@ -119,7 +114,7 @@ def agree(text: str, what: str) -> None:
     all_ = _gather(digest)
     differ = [i for i in range(all_.shape[0]) if not np.array_equal(all_[i], all_[0])]
     if differ:
-        raise ValueError(f"the processes do not run the same {what}: process(es) {differ} differ from process 0 "
+        raise InputError(f"the processes do not run the same {what}: process(es) {differ} differ from process 0 "
                          "(grid, parameters, model, step, chunk size, code, dtype, or loop kernels: XLA_FLAGS and "
                          "CFC_JAX_LOOP_KERNELS). Give every process the same command and environment.")
 
@@ -153,5 +148,5 @@ def shared(fn, what: str, lead_only: bool = True):
     for i in range(n):
         if all_[i, 0]:
             msg = all_[i].view(np.uint8)[4:4 + int(all_[i, 0]) - 1].tobytes().decode("utf-8", "replace")
-            raise ValueError(f"process {i} of this multi-process {what} stopped: {msg}")
+            raise InputError(f"process {i} of this multi-process {what} stopped: {msg}")
     return out

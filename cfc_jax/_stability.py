@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _manipulator as man
+from ._arm import TWO_LINK as arm
 from ._integrators import amplification
 from ._params import Params
 from ._trajectory import desired_tangential
@@ -50,13 +50,13 @@ def _path_mass(p: Params, ts):
     # one compiled program (not a dozen eagerly dispatched ops, each compiled on first use)
     x_path = desired_tangential(p, ts)[0]
     y = jnp.full_like(x_path, p.F_end / p.k_e)
-    q1, q2 = man.inverse_kinematics(p, x_path, y)
-    tr = man.trig(q1, q2)
+    q1, q2 = arm.inverse_kinematics(p, x_path, y)
+    tr = arm.kinematics(q1, q2)
     # the plant's (payload included) and the controller's normal inertia, and the normal
     # component of the joints' viscous friction, (J^-T diag(a4, a5) J^-1)_22 [kg/s]
-    j11, j12, _, _ = man.jacobian(p, tr)
-    damping = (p.a4 * j12 * j12 + p.a5 * j11 * j11) / man.jac_det(p, tr) ** 2
-    return (man.normal_effective_mass(man.plant_arm(p), tr), man.normal_effective_mass(man.controller_arm(p), tr),
+    j11, j12, _, _ = arm.jacobian(p, tr)
+    damping = (p.a4 * j12 * j12 + p.a5 * j11 * j11) / arm.jacobian_det(p, tr) ** 2
+    return (arm.normal_effective_mass(arm.plant(p), tr), arm.normal_effective_mass(arm.controller_model(p), tr),
             damping)
 
 

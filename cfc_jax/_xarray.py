@@ -12,6 +12,9 @@ import json
 
 import numpy as np
 
+from ._checks import InputError
+from ._closed_form import CLOSED_FORM_UNITS
+
 INSTALL = "pip install 'cfc_jax[xarray]' (xarray, and scipy for netCDF files)"
 
 
@@ -40,8 +43,6 @@ def sweep_to_xarray(res):
     variable named ``<name>_closed_form``, units in ``attrs["units"]``, how the sweep was run
     in the Dataset's ``attrs`` (nested values as JSON text)."""
     xr = _xr()
-    from ._sweep import CLOSED_FORM_UNITS
-
     dims = list(res.coords)
     coords = {k: (k, np.asarray(v), _units(res.units.get(k))) for k, v in res.coords.items()}
     data = {k: (dims, np.asarray(v), _units(res.units.get(k))) for k, v in res.metrics.items()}
@@ -74,9 +75,9 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
         batch_dims = tuple(f"batch{i}" for i in range(nb))
     batch_dims = tuple(batch_dims)
     if len(batch_dims) != nb:
-        raise ValueError(f"this rollout has {nb} batch axes (t has shape {t.shape}); got batch_dims={batch_dims}.")
+        raise InputError(f"this rollout has {nb} batch axes (t has shape {t.shape}); got batch_dims={batch_dims}.")
     if nb and np.ptp(t.reshape(-1, t.shape[-1]), axis=0).max() > 0:
-        raise ValueError("the batch's runs have different time grids; convert them one by one.")
+        raise InputError("the batch's runs have different time grids; convert them one by one.")
     data = {}
     for k, v in r._asdict().items():
         if v is None or k == "t":
@@ -93,6 +94,6 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
         cs["axis"] = ("axis", np.array(["tau", "n"]))
     for d, vals in (coords or {}).items():
         if d not in batch_dims:
-            raise ValueError(f"coords names {d!r}, which is not one of the batch dimensions {batch_dims}.")
+            raise InputError(f"coords names {d!r}, which is not one of the batch dimensions {batch_dims}.")
         cs[d] = (d, np.asarray(vals))
     return xr.Dataset(data, coords=cs, attrs={"title": "cfc_jax rollout", "Conventions": "CF-1.8"})

@@ -34,12 +34,15 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import jax
 import numpy as np
 
-from ._closed_loop import MODELS
-from ._integrators import INTEGRATORS
-from ._optimize import AGGREGATES
-from ._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params, suggest
+from .._board import Board
+from .._checks import InputError, suggest
+from .._closed_loop import MODELS
+from .._costs import AGGREGATES
+from .._integrators import INTEGRATORS
+from .._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params
 
 BASES = {"paper": paper_params, "case_study": case_study_params}
 # "both" runs the two models side by side (simulate only)
@@ -61,7 +64,7 @@ SECTIONS = ("params", "grid", "optimize")
 MAX_AXIS = 10**6
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario that cannot run: unknown name, wrong type, bad value, bad file."""
 
 
@@ -233,18 +236,18 @@ def resolve(raw: dict) -> dict:
     return scn
 
 
-def board_kwargs(scn: dict) -> dict:
-    """``simulate``'s board settings from a scenario: ``control_period``, ``sensor_period``,
-    ``delay`` and, when any noise is asked for (``sigma_F`` or ``sigma_q`` > 0 in ``[params]``,
-    the grid or the optimization's scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
-    kw = {k: scn[k] for k in ("control_period", "sensor_period", "delay") if k in scn}
+def board_settings(scn: dict) -> dict:
+    """``simulate``'s board settings from a scenario: ``board = Board(control_period,
+    sensor_period, delay)`` where the scenario names any of them and, when any noise is asked
+    for (``sigma_F`` or ``sigma_q`` > 0 in ``[params]``, the grid or the optimization's
+    scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
+    named = {k: scn[k] for k in ("control_period", "sensor_period", "delay") if k in scn}
+    kw = {"board": Board(**named)} if named else {}
     p = build_params(scn)
     tables = [scn.get("grid", {}), scn.get("optimize", {}).get("scenarios", {})]
     noisy = float(p.sigma_F) > 0 or float(p.sigma_q) > 0 or any(
         np.any(np.asarray(t.get(k, 0.0)) > 0) for t in tables for k in ("sigma_F", "sigma_q"))
     if noisy:
-        import jax
-
         kw["key"] = jax.random.key(int(scn.get("seed", 0)))
     return kw
 

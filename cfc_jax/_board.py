@@ -29,6 +29,7 @@ the sampling and control instants stay real branches.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -36,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _manipulator as man
+from ._arm import TWO_LINK as arm
+from ._checks import InputError, is_concrete, whole_number
 from ._closed_loop import (
     Control,
     Measurement,
@@ -48,7 +50,48 @@ from ._closed_loop import (
     plant_signals,
 )
 from ._integrators import INTEGRATORS, staged
-from ._params import Params, _is_concrete
+from ._params import Params
+
+
+@dataclasses.dataclass(frozen=True)
+class Board:
+    """The controller as it runs on a board (full model): ``simulate``, ``sweep`` and
+    ``optimize_gains`` take one as ``board=``.
+
+    ``control_period`` [s]: the control is computed every period from the latest measurement
+    and held (zero-order hold); ``None``: at every sensor sample. ``sensor_period`` [s]:
+    ``q``, ``q'`` and the force are sampled at this period and ``F_en'``, ``F_en''`` come from
+    the discrete force filter (bandwidth ``Params.w_f``); ``None``: every integration step.
+    ``delay``: the measurements reach the controller this many sensor periods late. Both
+    periods must be whole multiples of the integration step ``dt``; ``Board()`` (both
+    ``None``, no delay) is the continuous controller."""
+
+    control_period: float | None = None
+    sensor_period: float | None = None
+    delay: int = 0
+
+    @property
+    def sampled(self) -> bool:
+        """Whether this runs the sampled controller (a period is given)."""
+        return self.control_period is not None or self.sensor_period is not None
+
+    def as_dict(self) -> dict:
+        """The settings that differ from ``Board()``, ``{name: value}`` (plain values)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) != f.default}
+
+
+CONTINUOUS = Board()
+
+
+def as_board(board) -> Board:
+    """``board`` checked to be a ``Board`` (``None``: the continuous controller)."""
+    if board is None:
+        return CONTINUOUS
+    if not isinstance(board, Board):
+        raise InputError(f"board must be a cfc_jax.Board(control_period=..., sensor_period=..., delay=...) or None, "
+                         f"got {board!r}.")
+    return board
 
 
 class Sampling(NamedTuple):
@@ -93,12 +136,12 @@ def _whole(name: str, period, dt: float) -> int:
     try:
         v = float(period)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number of seconds or None, got {period!r}.") from None
+        raise InputError(f"{name} must be a number of seconds or None, got {period!r}.") from None
     if isinstance(period, bool) or not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive number of seconds or None, got {period!r}.")
+        raise InputError(f"{name} must be a positive number of seconds or None, got {period!r}.")
     n = round(v / dt)
     if n < 1 or abs(n * dt - v) > 1e-9 * v:
-        raise ValueError(f"{name}={v:g} s is not a whole multiple of dt={dt:g} s ({v / dt:.4g} steps); "
+        raise InputError(f"{name}={v:g} s is not a whole multiple of dt={dt:g} s ({v / dt:.4g} steps); "
                          f"give a multiple of dt, or a dt that divides it.")
     return int(n)
 
@@ -122,44 +165,43 @@ def key_parts(key) -> tuple[str, np.ndarray]:
     return "threefry2x32", np.asarray(key)
 
 
-def asks_for_board(model: str, control_period, sensor_period) -> bool:
+def asks_for_board(model: str, board: Board) -> bool:
     """Whether the settings run the sampled controller (the step is then bounded by the plant
     between control instants, ``max_stable_dt(..., sampled=True)``)."""
-    return model == "full" and (control_period is not None or sensor_period is not None)
+    return model == "full" and board.sampled
 
 
 def _noisy_params(p: Params) -> bool:
-    return any(_is_concrete(v) and np.any(np.asarray(v) > 0) for v in (p.sigma_F, p.sigma_q))
+    return any(is_concrete(v) and np.any(np.asarray(v) > 0) for v in (p.sigma_F, p.sigma_q))
 
 
-def plan(p: Params, model: str, dt: float, t_final: float, control_period=None, sensor_period=None, delay=0,
-         key=None) -> Sampling | None:
+def plan(p: Params, model: str, dt: float, t_final: float, board: Board = CONTINUOUS, key=None) -> Sampling | None:
     """Validate the board's settings; ``None`` for the continuous controller.
 
     ``sensor_period=None`` with a ``control_period``: the sensors sample every ``dt``.
     ``control_period=None`` with a ``sensor_period``: the control is computed at every sample.
     """
-    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
-        raise ValueError(f"delay counts whole sensor periods: a whole number >= 0, got {delay!r}.")
+    board = as_board(board)
+    delay = whole_number("delay (in sensor periods)", board.delay, 0)
     if key is not None and not is_key(key):
-        raise ValueError(f"key must be one jax.random key (jax.random.key(0)), got {key!r}.")
-    if control_period is None and sensor_period is None:
+        raise InputError(f"key must be one jax.random key (jax.random.key(0)), got {key!r}.")
+    if not board.sampled:
         if delay:
-            raise ValueError("delay counts sensor periods: give sensor_period (e.g. sensor_period=1e-4) with it.")
+            raise InputError("delay counts sensor periods: give sensor_period (e.g. sensor_period=1e-4) with it.")
         if key is not None or _noisy_params(p):
-            raise ValueError("noise is drawn per sensor sample: give sensor_period (e.g. 1e-4) and a key "
+            raise InputError("noise is drawn per sensor sample: give sensor_period (e.g. 1e-4) and a key "
                              "(jax.random.key(0)) for sigma_F, sigma_q > 0.")
         return None
     if model != "full":
-        raise ValueError(f"sampled control, delay and noise run on model='full'; the {model} model is the "
+        raise InputError(f"sampled control, delay and noise run on model='full'; the {model} model is the "
                          "continuous exact-cancellation limit (section 4).")
-    n_s = 1 if sensor_period is None else _whole("sensor_period", sensor_period, dt)
-    n_c = n_s if control_period is None else _whole("control_period", control_period, dt)
+    n_s = 1 if board.sensor_period is None else _whole("sensor_period", board.sensor_period, dt)
+    n_c = n_s if board.control_period is None else _whole("control_period", board.control_period, dt)
     if delay * n_s * dt >= t_final:
-        raise ValueError(f"delay={delay} sensor periods ({delay * n_s * dt:g} s) is not shorter than the run "
+        raise InputError(f"delay={delay} sensor periods ({delay * n_s * dt:g} s) is not shorter than the run "
                          f"(t_final={t_final:g} s).")
     if key is None and _noisy_params(p):
-        raise ValueError("a noisy run (sigma_F or sigma_q > 0) needs a key: simulate(..., key=jax.random.key(0)); "
+        raise InputError("a noisy run (sigma_F or sigma_q > 0) needs a key: simulate(..., key=jax.random.key(0)); "
                          "the same key repeats the run bit for bit.")
     return Sampling(n_c, n_s, int(delay), key is not None)
 
@@ -186,7 +228,7 @@ def initial(p: Params, s: Sampling) -> BoardState:
     """At rest on the path (``initial_state``), the estimator at the measured force, the
     buffer full of that first (noise-free) sample, the control of that sample."""
     x = initial_state(p, "full")
-    tr = man.trig(x.q1, x.q2)
+    tr = arm.kinematics(x.q1, x.q2)
     F_en = contact_at(p, tr, x.w1, x.w2)[5]
     m = Measurement(x.q1, x.q2, x.w1, x.w2, F_en, x.F_f_dot, force_filter_ddot(p, F_en, x.F_f, x.F_f_dot))
     held = control_law(p, jnp.zeros_like(x.q1), m, tr)
@@ -204,7 +246,7 @@ def stepper(p: Params, s: Sampling, counts, dt, integrator: str, key=None):
         key = jax.random.wrap_key_data(key)
 
     def measure(i, x: BoardState) -> BoardState:
-        tr = man.trig(x.q1, x.q2)
+        tr = arm.kinematics(x.q1, x.q2)
         F_en = contact_at(p, tr, x.w1, x.w2)[5]
         q1, q2 = x.q1, x.q2
         if s.noisy:
@@ -218,7 +260,7 @@ def stepper(p: Params, s: Sampling, counts, dt, integrator: str, key=None):
 
     def control(t, x: BoardState) -> BoardState:
         m = Measurement(*x.buf[0])
-        return x._replace(held=control_law(p, t, m, man.trig(m.q1, m.q2)))
+        return x._replace(held=control_law(p, t, m, arm.kinematics(m.q1, m.q2)))
 
     def advance(i, t, x: BoardState) -> BoardState:
         x = jax.lax.cond(i % n_sensor == 0, measure, lambda i, x: x, i, x)
@@ -226,7 +268,7 @@ def stepper(p: Params, s: Sampling, counts, dt, integrator: str, key=None):
         u1, u2 = x.held.u1, x.held.u2
 
         def f(tt, a: ArmState):
-            tr = man.trig_isolated(a.q1, a.q2, tt)
+            tr = arm.kinematics_isolated(a.q1, a.q2, tt)
             _, _, _, _, _, _, lam_tau, lam_n = contact_at(p, tr, a.w1, a.w2)
             dw1, dw2 = arm_acceleration(p, tr, a.w1, a.w2, u1, u2, lam_tau, lam_n)
             return ArmState(a.w1, a.w2, dw1, dw2)
@@ -239,5 +281,5 @@ def stepper(p: Params, s: Sampling, counts, dt, integrator: str, key=None):
 
 def signals(p: Params, t, x: BoardState) -> dict:
     """The signals of ``Rollout``: the true plant, and the control held at ``t``."""
-    tr = man.trig(x.q1, x.q2)
+    tr = arm.kinematics(x.q1, x.q2)
     return plant_signals(p, t, tr, x, x.held, contact_at(p, tr, x.w1, x.w2))

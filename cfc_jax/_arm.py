@@ -1,4 +1,5 @@
-r"""The two-link planar manipulator: eqs (1)-(11) and (65)-(73).
+r"""The manipulator: the ``Arm`` interface the controller and the closed loop call, and the
+article's two-link planar arm behind it (eqs 1-11 and 65-73).
 
 Everything is written out for the 2x2 case (closed-form inverses, trigonometry of
 ``q2 - q1`` from the angle-sum identities) so that one evaluation needs the sines and
@@ -8,7 +9,7 @@ reduction and two short polynomials each, docs/perf_notes.md).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -208,3 +209,78 @@ def reachable(p: Params, x, y) -> np.ndarray:
     r = np.hypot(np.asarray(x), np.asarray(y))
     l1, l2 = np.asarray(p.l1), np.asarray(p.l2)
     return (r < l1 + l2) & (r > np.abs(l1 - l2))
+
+
+def model_error_torques(p: Params, tr: Trig, w1, w2, r1, r2, qh1, qh2):
+    """``(M_hat - M) r + C_hat(q, q') q_hat' - C(q, q') q' + (F_hat - F) + (G_hat - G)`` [N m]: what
+    the controller's copy of the arm (``controller_arm``) gets wrong at joint accelerations
+    ``r`` and the joint rates ``q_hat'`` it believes in, written out for the two-link arm (the
+    differences of ``a1..a7`` first, so that without mismatch every term is an exact zero)."""
+    a, ah = plant_arm(p), controller_arm(p)
+    d1, d2, d3 = ah.a1 - a.a1, (ah.a2 - a.a2) * tr.c21, ah.a3 - a.a3
+    e1 = (d1 * r1 + d2 * r2 - tr.s21 * w2 * (ah.a2 * qh2 - a.a2 * w2) + (ah.a4 - a.a4) * w1
+          + (ah.a6 - a.a6) * tr.c1)
+    e2 = (d2 * r1 + d3 * r2 + tr.s21 * w1 * (ah.a2 * qh1 - a.a2 * w1) + (ah.a5 - a.a5) * w2
+          + (ah.a7 - a.a7) * tr.c2)
+    return e1, e2
+
+
+class Arm(Protocol):
+    """What the controller, the closed loop, the board and the closed forms ask of a manipulator
+    (eqs 1-11): its configuration's kinematic terms, the tool's position and Jacobian (and the
+    Jacobian's rate), the terms of eq (1) (mass matrix, Coriolis, viscous and gravity torques),
+    and which copy of the arm the plant is and which the controller believes in.
+
+    Every method is pure and unbatched; ``kin`` is what ``kinematics`` returns for a
+    configuration, so that the trigonometry of one state is evaluated once. Joint-space
+    vectors are tuples of scalars."""
+
+    def kinematics(self, q1, q2): ...
+    def kinematics_isolated(self, q1, q2, token): ...
+    def kinematics_given(self, q1, q2, kin): ...
+    def tool_position(self, p: Params, kin): ...
+    def jacobian(self, p: Params, kin): ...
+    def jacobian_det(self, p: Params, kin): ...
+    def jacobian_solve(self, p: Params, kin, v1, v2): ...
+    def jacobian_rate_times(self, p: Params, kin, w1, w2, z1, z2): ...
+    def mass_matrix(self, p: Params, kin): ...
+    def mass_solve(self, p: Params, kin, b1, b2): ...
+    def coriolis_times(self, p: Params, kin, w1, w2, z1, z2): ...
+    def viscous(self, p: Params, w1, w2): ...
+    def gravity(self, p: Params, kin): ...
+    def model_error_torques(self, p: Params, kin, w1, w2, r1, r2, qh1, qh2): ...
+    def plant(self, p: Params) -> Params: ...
+    def controller_model(self, p: Params) -> Params: ...
+    def inverse_kinematics(self, p: Params, x, y): ...
+    def normal_effective_mass(self, p: Params, kin): ...
+    def cartesian_inertia(self, p: Params, kin): ...
+
+
+class PlanarTwoLink:
+    """The article's planar two-link arm with lumped parameters ``a1..a7`` (eqs 65-73), as an
+    ``Arm``: the functions of this module."""
+
+    kinematics = staticmethod(trig)
+    kinematics_isolated = staticmethod(trig_isolated)
+    kinematics_given = staticmethod(trig_given)
+    tool_position = staticmethod(forward_kinematics)
+    jacobian = staticmethod(jacobian)
+    jacobian_det = staticmethod(jac_det)
+    jacobian_solve = staticmethod(jac_solve)
+    jacobian_rate_times = staticmethod(jac_dot_times)
+    mass_matrix = staticmethod(mass_matrix)
+    mass_solve = staticmethod(mass_solve)
+    coriolis_times = staticmethod(coriolis_times)
+    viscous = staticmethod(viscous)
+    gravity = staticmethod(gravity)
+    model_error_torques = staticmethod(model_error_torques)
+    plant = staticmethod(plant_arm)
+    controller_model = staticmethod(controller_arm)
+    inverse_kinematics = staticmethod(inverse_kinematics)
+    normal_effective_mass = staticmethod(normal_effective_mass)
+    cartesian_inertia = staticmethod(cartesian_inertia)
+
+
+# The arm every model runs on. Its methods are the functions above, so a model traced through
+# the interface is the same program, operation for operation.
+TWO_LINK: Arm = PlanarTwoLink()

@@ -1,0 +1,92 @@
+"""The checks every entry point shares: one home for each rule about a user's input.
+
+Every refusal is an ``InputError`` (a ``ValueError``) with one line that names the value and
+what would be accepted; the command line exits 2 on it and 1 on anything else.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+
+class InputError(ValueError):
+    """A value given by the user that cannot run: the message names it and what would do."""
+
+
+def is_concrete(x: Any) -> bool:
+    """Whether ``x`` is a value rather than a tracer of ``jit``, ``vmap`` or ``grad``."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def suggest(name: str, choices) -> str:
+    """`` Did you mean 'x'?`` for the choices closest to ``name`` (case folded first), or ``""``."""
+    choices = tuple(choices)
+    folded = [c for c in choices if c.lower() == str(name).lower()]
+    close = folded or difflib.get_close_matches(str(name), choices, n=3, cutoff=0.5)
+    return f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+
+
+def check_choice(what: str, value, choices) -> None:
+    """Refuse ``value`` unless it is one of ``choices`` (names exact, case included)."""
+    choices = tuple(choices)
+    if not isinstance(value, str) or value not in choices:
+        raise InputError(f"{what} must be one of {choices}, got {value!r}." + suggest(str(value), choices))
+
+
+def whole_number(name: str, value, minimum: int = 0, integral_floats: bool = False) -> int:
+    """``value`` as an ``int >= minimum``; booleans are refused. ``integral_floats``: a float
+    with an integral value (``5.0``) is taken too."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, np.integer))
+    if not ok and integral_floats and not isinstance(value, bool):
+        try:
+            ok = float(value).is_integer()
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+    n = (int(float(value)) if integral_floats else int(value)) if ok else None
+    if n is None or n < minimum:
+        raise InputError(f"{name} must be a whole number >= {minimum}, got {value!r}.")
+    return n
+
+
+def seconds(name: str, value, accepted: str = "") -> float:
+    """``value`` as a positive finite number of seconds; ``accepted`` names what else the
+    caller takes (``", None or 'auto'"``)."""
+    bad = InputError(f"{name} must be a positive finite number of seconds{accepted}, got {value!r}.")
+    if isinstance(value, bool):
+        raise bad
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise bad from None
+    if not (math.isfinite(v) and v > 0):
+        raise bad
+    return v
+
+
+def mem_available() -> float:
+    """Bytes of memory this machine has free (``MemAvailable``; ``inf`` where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return float("inf")
+
+
+def check_memory(n_bytes: float, what: str, hint: str) -> None:
+    """Refuse work whose arrays would not fit in the memory this machine has free."""
+    avail = mem_available()
+    if n_bytes > 0.8 * avail:
+        raise InputError(f"{what} would need about {n_bytes / 2**30:.3g} GiB of memory and "
+                         f"{avail / 2**30:.3g} GiB are free; {hint}.")

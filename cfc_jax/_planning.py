@@ -1,0 +1,204 @@
+"""Planning a run before anything is compiled: the step, the horizon, the saved samples,
+the workspace, the memory, and what reverse mode stores.
+
+Everything here takes concrete values and raises ``InputError`` with one line; ``simulate``,
+``sweep`` and ``optimize_gains`` (and the command line, before it writes anything) call it.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _closed_loop
+from ._checks import InputError, check_choice, is_concrete, mem_available, seconds, whole_number
+from ._environment import surface
+from ._io import CfcWarning
+from ._params import ARRAY_FIELDS, Params
+from ._stability import max_stable_dt
+from ._trajectory import desired_tangential
+
+DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
+# What reverse mode stores of a rollout (``simulate``'s ``checkpoint``): one state per saved
+# sample and per step of the segment being transposed, one state per step, or everything.
+CHECKPOINTS = ("segments", "steps", "none")
+# The step counter is int32 (it indexes the time grid inside the scan).
+MAX_STEPS = 2**31 - 1
+# Floats a saved sample of a ``Rollout`` holds (its time series and flags), per model.
+SAMPLE_FLOATS = {"reduced": 14, "full": 26}
+
+
+def all_concrete(p: Params) -> bool:
+    """Whether every field of ``p`` is a value (no tracer)."""
+    return all(is_concrete(v) for v in jax.tree_util.tree_leaves(p))
+
+
+def rollout_bytes(model: str, n_samples: int) -> float:
+    """Bytes of the saved samples of one run, and of the copy that reaches the host."""
+    return float(n_samples) * SAMPLE_FLOATS[model] * jnp.zeros((), float).dtype.itemsize * 2
+
+
+def check_unbatched(p: Params, what: str = "simulate") -> None:
+    """Refuse a batched ``Params`` outside ``vmap`` with one line naming the field."""
+    for k in ARRAY_FIELDS:
+        shape = np.shape(getattr(p, k))
+        if shape != ():
+            raise InputError(
+                f"{what} runs one parameter set, but params.{k} has shape {shape}: batch with jax.vmap "
+                f"(e.g. jax.vmap(lambda v: cfc_jax.simulate(p.replace({k}=v)))(values)) or use cfc_jax.sweep."
+            )
+
+
+def _nice_floor(x: float) -> float:
+    """Largest ``{1, 2, 5} x 10^k`` not above ``x``."""
+    e = math.floor(math.log10(x))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10.0**e <= x * (1 + 1e-12):
+            return m * 10.0**e
+    return 10.0 ** (e - 1) * 5.0
+
+
+def auto_dt(model: str, bound: float) -> float:
+    """The model's default step, or a round step at half the stability bound if smaller."""
+    return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
+
+
+def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool, sampled: bool = False) -> float:
+    """The step size ``simulate`` uses; the same whatever transformation ``p`` went through.
+
+    ``None``: the model's default ``DEFAULT_DT[model]``. ``"auto"``: the default, or a
+    round step inside the linear stability bound if that is smaller; needs concrete
+    parameters, since a step size decides the number of steps. A number: itself. With
+    concrete parameters and ``check``, a step beyond the bound is refused.
+    """
+    concrete = all_concrete(p)
+    if isinstance(dt, str):
+        if dt != "auto":
+            raise InputError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.")
+        if not concrete:
+            raise InputError(
+                "dt='auto' picks the step from the stability bound of concrete parameters, but these are traced "
+                "(inside jit, vmap or grad). Give dt as a number (cfc_jax.max_stable_dt(params, model) gives the "
+                "bound), so that every run of the batch uses the same step."
+            )
+        return auto_dt(model, max_stable_dt(p, model, integrator, t_final, sampled)[0])
+    if isinstance(dt, jax.core.Tracer):
+        raise InputError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
+    dt = seconds("dt", DEFAULT_DT[model] if dt is None else dt, ", None or 'auto'")
+    if concrete and check:
+        bound, (lam, label) = max_stable_dt(p, model, integrator, t_final, sampled)
+        if dt > bound:
+            raise InputError(
+                f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s for these gains "
+                f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label}). Use dt <= {bound:.3g}, or dt='auto'."
+            )
+    return dt
+
+
+@jax.jit
+def _path_and_surface(p: Params, ts):
+    x = desired_tangential(p, ts)[0]
+    return x, surface(p, x)
+
+
+def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
+    """Refuse a desired path the two-link arm cannot follow (concrete parameters only).
+
+    The path of eq (77) over ``[0, t_final]`` at the nominal surface and at the deepest
+    point the tool is pressed to must lie inside the reachable annulus, away from the
+    singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
+    by ``|sin(q2 - q1)| >= min_sin``.
+    """
+    ts = np.linspace(0.0, t_final, 257)
+    x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
+    deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
+    l1, l2 = float(p.l1), float(p.l2)
+    for y in (0.0, deep):
+        r = np.hypot(x, y)
+        # law of cosines: cos(q2 - q1) = (r^2 - l1^2 - l2^2) / (2 l1 l2)
+        c = (r**2 - l1**2 - l2**2) / (2 * l1 * l2)
+        out = np.abs(c) >= 1.0
+        if out.any():
+            i = int(np.argmax(out))
+            raise InputError(
+                f"the desired path leaves the arm's workspace: at t = {ts[i]:.3g} s it asks for (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m, {r[i]:.4g} m from the base; the arm reaches {abs(l1 - l2):.4g} to "
+                f"{l1 + l2:.4g} m (check c0, v_max, t_c1..t_c4, l1, l2)."
+            )
+        s = np.sqrt(np.maximum(0.0, 1.0 - c**2))
+        if s.min() < min_sin:
+            i = int(np.argmin(s))
+            raise InputError(
+                f"the desired path passes through a singular configuration: at t = {ts[i]:.3g} s, (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m puts the arm {'stretched' if c[i] > 0 else 'folded'} "
+                f"(|sin(q2 - q1)| = {s[i]:.2g} < {min_sin:g}), where the Jacobian cannot be inverted."
+            )
+
+
+# ``reverse_checkpoint`` stores one state per step up to this much memory
+STEPS_BUDGET = 2**30
+
+
+def reverse_checkpoint(model: str, n_rollouts: int, n_steps: int) -> str:
+    """The faster of ``CHECKPOINTS`` for a reverse-mode gradient through ``n_rollouts``
+    continuous rollouts of ``n_steps`` steps: ``"steps"`` where one state per step of every
+    rollout fits in ``STEPS_BUDGET`` and in a quarter of the free memory, else ``"segments"``."""
+    check_choice("model", model, _closed_loop.MODELS)
+    n_rollouts, n_steps = whole_number("n_rollouts", n_rollouts, 1), whole_number("n_steps", n_steps, 1)
+    leaves = len({"reduced": _closed_loop.ReducedState, "full": _closed_loop.FullState}[model]._fields)
+    # the state, and the step's flags and time (one float each, rounding up)
+    n_bytes = float(n_rollouts) * n_steps * (leaves + 2) * jnp.zeros((), float).dtype.itemsize
+    return "steps" if n_bytes <= min(STEPS_BUDGET, 0.25 * mem_available()) else "segments"
+
+
+def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
+    """Validate a horizon and a save interval; ``(t_final, n_steps, save_every, n_seg)``."""
+    t_final = seconds("t_final", t_final)
+    if t_final < dt * (1 - 1e-9):
+        raise InputError(f"t_final={t_final:g} s is shorter than one step dt={dt:g} s.")
+    steps = t_final / dt
+    if steps > MAX_STEPS:
+        raise InputError(f"t_final / dt = {steps:.3g} steps exceeds the {MAX_STEPS:,} steps one run can take "
+                         f"(and would take hours); use a larger dt or a shorter t_final.")
+    n_steps = max(1, int(round(steps)))
+    save_every = whole_number("save_every", 1 if save_every is None else save_every, 1, integral_floats=True)
+    if save_every > n_steps:
+        raise InputError(f"save_every={save_every} is more than the run's {n_steps} steps "
+                         f"(t_final={t_final:g} s, dt={dt:g} s): nothing after t = 0 would be saved.")
+    n_seg = math.ceil(n_steps / save_every)
+    run = n_seg * save_every
+    if run - n_steps > max(1, 0.01 * n_steps):
+        raise InputError(
+            f"save_every={save_every} does not divide the run's {n_steps} steps: the horizon would stretch "
+            f"from {t_final:g} s to {run * dt:g} s. Use a save_every that divides {n_steps}, or adjust t_final."
+        )
+    return t_final, n_steps, save_every, n_seg
+
+
+def checkpoint_mode(checkpoint) -> str:
+    """``simulate``'s ``checkpoint`` as one of ``CHECKPOINTS``."""
+    if isinstance(checkpoint, (bool, np.bool_)):
+        return "segments" if checkpoint else "none"
+    if not isinstance(checkpoint, str):
+        raise TypeError(f"checkpoint must be True, False or one of {CHECKPOINTS}, got {checkpoint!r}.")
+    check_choice("checkpoint", checkpoint, CHECKPOINTS)
+    return checkpoint
+
+
+def warn_reduced_limits(p: Params, model: str) -> None:
+    """Warn when the reduced model is asked for what it leaves out: an arm model error (it has no
+    arm), or an underestimated stiffness (it shows the slow manifold only, while the fast mode
+    it leaves out is unstable, ``cfc_jax.modes``)."""
+    if model == "reduced" and any(is_concrete(v) and np.any(np.asarray(v) != 0) for v in (p.arm_error, p.payload)):
+        warnings.warn("the reduced model has no arm: arm_error and payload are ignored (model='full' uses them).",
+                      CfcWarning, stacklevel=3)
+    if model == "reduced" and is_concrete(p.k_e_error) and np.any(np.asarray(p.k_e_error) < 0):
+        warnings.warn(
+            f"k_e_error={float(np.min(np.asarray(p.k_e_error))):+.3g} < 0: with an underestimated stiffness the "
+            "exact-cancellation loop is unstable (a fast mode that the reduced model leaves out, see "
+            "cfc_jax.modes(p, 'reduced')); only model='full' with its force filter can tell whether it holds.",
+            CfcWarning, stacklevel=3)

@@ -41,9 +41,9 @@ def main(argv=None):
     kw = dict(model="full", t_final=args.steps * dt, dt=dt, save_every=args.steps // 10, check_stability=False)
     cases = {
         "continuous": dict(),
-        "board 1 kHz / 10 kHz": dict(control_period=1e-3, sensor_period=1e-4),
-        "board 1 kHz / 10 kHz, noise": dict(control_period=1e-3, sensor_period=1e-4, noise=True),
-        "board 10 kHz / 10 kHz": dict(control_period=1e-4, sensor_period=1e-4),
+        "board 1 kHz / 10 kHz": dict(board=cfc_jax.Board(1e-3, 1e-4)),
+        "board 1 kHz / 10 kHz, noise": dict(board=cfc_jax.Board(1e-3, 1e-4), noise=True),
+        "board 10 kHz / 10 kHz": dict(board=cfc_jax.Board(1e-4, 1e-4)),
     }
     devices = jax.devices()
     print(f"jax {jax.__version__}, {'float32' if args.float32 else 'float64'}, {len(devices)} device(s), "

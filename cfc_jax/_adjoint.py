@@ -131,7 +131,7 @@ def _adjoint_bwd(f, parts, res, g):
         ct_k = tree_map(lambda gi, ci: scale(w * dt, gi) + ci, gc, ct_k_next)
         kp, vjp = jax.vjp(lambda sel, tt, y: f_packed(sel, tt, y, aux), selp, t + h, yp)
         ct_sel, ct_tt, ct_y = vjp(ct_k)
-        # computed once, read by the two carries it feeds (``by_one``, as ``_cotangent_once``)
+        # computed once, read by the two carries it feeds (``by_one``, as ``cotangent_once``)
         ct_y = tree_map(lambda z: by_one(z, h), ct_y)
         ct_x = tree_map(jax.numpy.add, ct_x, ct_y)
         ct_p = [a + b for a, b in zip(ct_p, ct_sel)]

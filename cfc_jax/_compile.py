@@ -50,12 +50,14 @@ LOOP_KERNEL_OPT_OUT = "CFC_JAX_LOOP_KERNELS"  # "0": use_loop_kernels changes no
 
 def backend_started() -> bool:
     """Whether JAX's backends have started (after which ``XLA_FLAGS`` and the host device count
-    are fixed). Public JAX has no query for it; ``jax_num_cpu_devices``' validator refuses an
-    update once they have, so setting it to its own value answers without changing anything."""
+    are fixed). Public JAX has no query for it; ``jax_num_cpu_devices``' validator refuses a
+    new value once they have, so a change and its undoing answer without changing anything."""
+    current = jax.config.jax_num_cpu_devices
     try:
-        jax.config.update("jax_num_cpu_devices", jax.config.jax_num_cpu_devices)
+        jax.config.update("jax_num_cpu_devices", current + 1)
     except RuntimeError:
         return True
+    jax.config.update("jax_num_cpu_devices", current)
     return False
 
 

@@ -27,7 +27,7 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
     leaves at a time as complex numbers (``pair_leaves``), so that XLA's CPU backend computes both
     of a pair in one fusion. The full model's two joint accelerations then share their control
     law: 1.09-1.11x faster forward and 1.06-1.37x faster reverse mode (BENCHMARKS.md, sixth
-    session); the cotangent of each stage's input is computed once (``_cotangent_once``).
+    session); the cotangent of each stage's input is computed once (``cotangent_once``).
     Same values to round-off. Worth it where every leaf is batched alike (under
     ``vmap`` a pair is batched if either half is) and only on a CPU (pick it with
     ``pairs_pay()``); ``f`` must return the structure and dtypes of ``x``.
@@ -48,7 +48,7 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
         h = node * dt
         y = axpy(h, unpack(kp), unpack(xp))
         if pack is not unpaired:
-            y = unpack(_cotangent_once(pack(y), h))
+            y = unpack(cotangent_once(pack(y), h))
         k = pack(f(t + h, y))
         return k, k
 
@@ -68,7 +68,7 @@ def unpaired(v):
 
 
 @jax.custom_jvp
-def _cotangent_once(zs, h):
+def cotangent_once(zs, h):
     """``zs`` (a tuple of complex arrays), whose derivative XLA computes once.
 
     Why: the transpose of a stage's input ``y = x + h k`` sends the cotangent of ``y`` to
@@ -84,7 +84,7 @@ def _cotangent_once(zs, h):
     return zs
 
 
-@_cotangent_once.defjvp
+@cotangent_once.defjvp
 def _cotangent_once_jvp(primals, tangents):
     (zs, h), (ts, _) = primals, tangents
     # (the output does not depend on h: its tangent is not needed)

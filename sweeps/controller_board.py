@@ -49,8 +49,8 @@ def fig14_board(cfc_jax, jax, jnp, args, out):
     def batch(q, **board):  # both filters at once (the programs of the rate map's batches)
         return jax.vmap(lambda w: cfc_jax.simulate(q.replace(w_f=w), **kw, **board))(w_fs)
 
-    runs = (batch(p), batch(p, control_period=1e-3, sensor_period=1e-4),
-            batch(p.replace(sigma_F=0.05), control_period=1e-3, sensor_period=1e-4, key=jax.random.key(0)))
+    runs = (batch(p), batch(p, board=cfc_jax.Board(1e-3, 1e-4)),
+            batch(p.replace(sigma_F=0.05), board=cfc_jax.Board(1e-3, 1e-4), key=jax.random.key(0)))
     for col, w_f in enumerate((2000.0, args.w_f_narrow)):
         cont, board, noisy = (jax.tree_util.tree_map(lambda v: v[col], r) for r in runs)
         t = np.asarray(cont.t)
@@ -93,7 +93,7 @@ def rate_map(cfc_jax, jax, jnp, args, out, p, tag, title):
             period = 1e-4 * max(1, round(1e4 / rate))
             q = p.replace(sigma_F=float(s))
             key = jax.random.key(1) if s > 0 else None
-            r = jax.vmap(lambda w: cfc_jax.simulate(q.replace(w_f=w), control_period=period, sensor_period=1e-4,
+            r = jax.vmap(lambda w: cfc_jax.simulate(q.replace(w_f=w), board=cfc_jax.Board(period, 1e-4),
                                                     key=key, **kw))(jnp.asarray(w_fs))
             dev[i, j] = _dev(r.F_en, cont.F_en, cont.t[0])
     fig, axes = plt.subplots(1, len(noises), figsize=(4.5 * len(noises), 4), squeeze=False)
@@ -143,7 +143,7 @@ def mismatch_map(cfc_jax, jax, jnp, args, out):
         return np.asarray(f(jnp.asarray(E.ravel()), jnp.asarray(W.ravel())).diverged).reshape(E.shape)
 
     div_cont = runs()
-    div_board = runs(control_period=1e-3, sensor_period=1e-4)
+    div_board = runs(board=cfc_jax.Board(1e-3, 1e-4))
     fig, ax = plt.subplots(figsize=(7, 5))
     ax.contourf(wf_fine, errs_fine, lin.astype(float), levels=[0.5, 1.5], colors=["#f4c7c3"])
     ax.contour(wf_fine, errs_fine, lin.astype(float), levels=[0.5], colors="r")
@@ -184,7 +184,7 @@ def design(cfc_jax, jax, jnp, args, out):
     # the stiffness known to +-20 %; designing on the +-10 % set left an optimum that 1 in 48
     # held-out noisy runs (16 in 48 with 4 design keys) drove into divergence at -10 %
     scen = {"k_e_error": np.array(args.k_e_errors, float)}
-    board = dict(control_period=1e-3, sensor_period=1e-4)
+    board = dict(board=cfc_jax.Board(1e-3, 1e-4))
     keys = jax.random.split(jax.random.key(0), args.n_keys)
     res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c", "w_f"), model="full", scenarios=scen,
                                  steps=args.opt_steps, t_final=args.t_design, save_every=10, keys=keys,

@@ -20,8 +20,7 @@ from _common import parser, setup, write_json
 
 def main(argv=None):
     ap = parser(__doc__.splitlines()[0], "python sweeps/optimize_gains.py --out results/optimize --steps 20")
-    from cfc_jax._closed_loop import MODELS
-    from cfc_jax._optimize import AGGREGATES
+    from cfc_jax import AGGREGATES, MODELS
 
     ap.add_argument("--model", choices=tuple(MODELS), default="reduced")
     ap.add_argument("--steps", type=int, default=15, help="L-BFGS iterations per optimization")

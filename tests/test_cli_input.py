@@ -26,7 +26,7 @@ class Run:
 @pytest.fixture
 def run(capsys):
     """The real command line, in this process (no JAX import per call): ``run(*argv)``."""
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     def call(*argv):
         capsys.readouterr()
@@ -271,14 +271,14 @@ def test_optimize_killed_and_rerun_equals_uninterrupted(run, tmp_path):
 
 
 def test_reproduce_reports_a_failing_script_in_one_line(run, tmp_path, monkeypatch):
-    from cfc_jax import _cli
+    from cfc_jax.cli import _reproduce
 
     scripts = tmp_path / "scripts"
     scripts.mkdir()
     (scripts / "fig14_full_model.py").write_text("import sys\nprint('Traceback: deep inside', file=sys.stderr)\n"
                                                  "sys.exit('fig14: the figure could not be drawn')\n")
-    monkeypatch.setattr(_cli, "_scripts_dir", lambda: str(scripts))
-    monkeypatch.setattr(_cli, "FIGURE_SCRIPTS", [("fig14_full_model.py", "fig14", "Fig 14")])
+    monkeypatch.setattr(_reproduce, "scripts_dir", lambda: str(scripts))
+    monkeypatch.setattr(_reproduce, "FIGURE_SCRIPTS", [("fig14_full_model.py", "fig14", "Fig 14")])
     proc = run("reproduce", "--out", str(tmp_path / "figs"), "--quiet")
     assert proc.returncode == 1
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
@@ -306,7 +306,7 @@ def test_refusals_come_before_the_output_folder_is_written(run, tmp_path):
 
 
 def test_argument_errors_are_one_line_with_a_suggestion(capsys):
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     with pytest.raises(SystemExit) as e:
         main(["simulate", "--model", "Full"])

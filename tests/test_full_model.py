@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import cfc_jax
+from cfc_jax import _arm as man
 from cfc_jax import _closed_loop
-from cfc_jax import _manipulator as man
 
 
 @pytest.fixture(scope="module")

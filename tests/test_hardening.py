@@ -209,7 +209,7 @@ SURFACE = textwrap.dedent(
     """
     import matplotlib
     matplotlib.use("svg")
-    import cfc_jax, cfc_jax._plots, cfc_jax._cli
+    import cfc_jax, cfc_jax._plots, cfc_jax.cli
     assert matplotlib.get_backend() == "svg", matplotlib.get_backend()
     ns = {}
     exec("from cfc_jax import *", ns)
@@ -225,7 +225,7 @@ def test_package_surface():
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
     assert os.path.exists(os.path.join(os.path.dirname(cfc_jax.__file__), "py.typed"))
     assert cfc_jax.reduced_normal_rate.__module__ == "cfc_jax._closed_loop"
-    from cfc_jax import _scenario
+    from cfc_jax.cli import _scenario
 
     assert _scenario.MODEL_CHOICES[:-1] == tuple(cfc_jax.MODELS) and _scenario.AGGREGATES == ("mean", "worst", "cvar")
 
@@ -349,5 +349,5 @@ def test_pareto_front_checks_its_parameters_as_simulate_does():
     p = cfc_jax.case_study_params()
     with pytest.raises(ValueError, match="noise is drawn per sensor sample"):
         cfc_jax.pareto_front(p.replace(sigma_F=1.0), [1e6], t_final=0.05, dt=1e-3, steps=0)
-    with pytest.warns(cfc_jax._io.CfcWarning, match="underestimated stiffness"):
+    with pytest.warns(cfc_jax.CfcWarning, match="underestimated stiffness"):
         cfc_jax.pareto_front(p.replace(k_e_error=-0.1), [1e6], t_final=0.05, dt=1e-3, steps=0)

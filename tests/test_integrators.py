@@ -40,7 +40,7 @@ def test_stage_pairs_round_trip_bit_for_bit():
     import jax.numpy as jnp
 
     from cfc_jax._closed_loop import FullState
-    from cfc_jax._integrators import _pairs
+    from cfc_jax._integrators import pair_leaves as _pairs
 
     v = np.array([1.5, -0.0, np.inf, -np.inf, np.nan, 5e-324, -1e308, 0.1])
     x = FullState(*[jnp.asarray(np.roll(v, i)) for i in range(6)])
@@ -89,7 +89,7 @@ def test_stage_input_cotangent_is_passed_on_unchanged():
     import jax
     import jax.numpy as jnp
 
-    from cfc_jax._integrators import _cotangent_once
+    from cfc_jax._integrators import cotangent_once as _cotangent_once
 
     rng = np.random.default_rng(0)
     parts = rng.standard_normal((4, 7)) * np.array([1e-300, 1e-10, 1.0, 1e10, 1e300, -0.0, 3.0])
@@ -149,7 +149,8 @@ def test_written_out_adjoint_equals_jaxs_derivative_of_rk4(n_leaves):
     import jax
     import jax.numpy as jnp
 
-    from cfc_jax._integrators import rk4, rk4_adjoint
+    from cfc_jax._adjoint import rk4_adjoint
+    from cfc_jax._integrators import rk4
 
     def f(p, t, x):
         out = [x[1] * p["w"] + jnp.cos(t * p["c"]), -jnp.sin(x[0]) - p["d"] * x[1] * x[-1]]

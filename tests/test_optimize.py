@@ -37,7 +37,7 @@ def test_an_optimization_compiles_its_step_once():
     b = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(2.0, 8e6, t_start=1.5), **kw)
     assert a.info["steps_done"] == 2 and a.loss == b.loss
     programs = [f for _, _, value_and_grad, step in _optimize._PROGRAMS.values() for f in (value_and_grad, step)]
-    sizes = [f._cache_size() for f in programs]  # 0: a program built and refused before its first step
+    sizes = [f.cache_size() for f in programs]  # 0: a program built and refused before its first step
     assert max(sizes) == 1 and all(n <= 1 for n in sizes), sizes
 
 
@@ -99,15 +99,15 @@ def test_line_search_values_are_reused_only_at_the_new_iterate(name):
 def test_a_pareto_front_for_other_values_compiles_nothing():
     """The parameters and ratios are arguments of the front's programs: a second front with
     other parameter values and ratios (as many) reuses both programs, and computes for them."""
-    from cfc_jax import _optimize
+    from cfc_jax import _pareto
 
     kw = dict(gains=("k_k",), t_start=0.05, t_final=0.1, dt=1e-3, steps=1)
     a = cfc_jax.pareto_front(_steady_case(1000.0, -0.005), [1e5, 1e6], **kw)
     b = cfc_jax.pareto_front(_steady_case(2000.0, -0.004), [1e5, 1e6], **kw)
     c = cfc_jax.pareto_front(_steady_case(1000.0, -0.005), [2e5, 3e6], **kw)
-    (key,) = [k for k in _optimize._PARETO if k[:3] == (("k_k",), "reduced", 0.1) and k[5] == 0.05]
-    _, step, errors = _optimize._PARETO[key]
-    assert step._cache_size() == 1 and errors._cache_size() == 1
+    (key,) = [k for k in _pareto._PARETO if k[:3] == (("k_k",), "reduced", 0.1) and k[5] == 0.05]
+    _, step, errors = _pareto._PARETO[key]
+    assert step.cache_size() == 1 and errors.cache_size() == 1
     # each call computed for its own parameters and its own ratios
     assert np.all(np.isfinite(b.F_err)) and not np.array_equal(a.F_err, b.F_err)
     assert not np.array_equal(a.gains["k_k"], c.gains["k_k"])
@@ -182,11 +182,11 @@ def test_forward_mode_gradient_equals_reverse():
 
 
 def test_reverse_mode_stores_steps_only_where_they_fit():
-    from cfc_jax._optimize import _auto_mode
+    from cfc_jax._optimize import auto_mode as _auto_mode
 
     assert cfc_jax.reverse_checkpoint("full", 256, 2000) == "steps"  # ~33 MB in f64
     assert cfc_jax.reverse_checkpoint("full", 4096, 10**5) == "segments"  # ~26 GB
-    budget = cfc_jax._rollout.STEPS_BUDGET
+    budget = cfc_jax._planning.STEPS_BUDGET
     per_step = (6 + 2) * 8  # the full model's state, flags and time, f64 (conftest)
     assert cfc_jax.reverse_checkpoint("full", 1, budget // per_step + 1) == "segments"
     # forward mode for few gains, whatever the memory (so that a resumed run is the same run)
@@ -195,8 +195,8 @@ def test_reverse_mode_stores_steps_only_where_they_fit():
     # anything but a bool or one of the names is refused, and so are bad sizes
     for bad in (None, 0.5, "step", b"steps"):
         with pytest.raises((TypeError, ValueError)):
-            cfc_jax._rollout.checkpoint_mode(bad)
-    assert [cfc_jax._rollout.checkpoint_mode(v) for v in (True, np.bool_(False), "steps")] == ["segments", "none", "steps"]
+            cfc_jax._planning.checkpoint_mode(bad)
+    assert [cfc_jax._planning.checkpoint_mode(v) for v in (True, np.bool_(False), "steps")] == ["segments", "none", "steps"]
     with pytest.raises(ValueError, match="model"):
         cfc_jax.reverse_checkpoint("Full", 1, 10)
     with pytest.raises(ValueError, match="n_rollouts"):
@@ -218,7 +218,8 @@ def _scans(jaxpr):
 def test_forward_mode_line_search_stays_in_forward_mode():
     # optax's zoom line search takes jax.value_and_grad of its value_fn: in forward mode the
     # value_fn handed to it must give the same gradient without any reverse (transposed) scan
-    from cfc_jax._optimize import _forward_value, make_loss
+    from cfc_jax._costs import make_loss
+    from cfc_jax._optimize import forward_value as _forward_value
 
     p = cfc_jax.case_study_params(profile="uniform", h=-0.004, eps_contact=1e-4)
     cost = cfc_jax.tracking_cost(1.0, 1e6)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import cfc_jax
-from cfc_jax._sweep import METRIC_UNITS
+from cfc_jax._metrics import METRIC_UNITS
 
 METRICS = tuple(METRIC_UNITS)
 GRID = {"k_k": [5000.0, 12000.0, 20000.0, 40000.0], "k_c": [200.0, 280.0, 330.0, 400.0, 500.0],
@@ -149,7 +149,7 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
     assert "process 0 of this multi-process sweep stopped" in _log(tmp_path, 1)
 
     single = str(tmp_path / "one")
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     assert main(_cli(single)[3:]) == 0, capsys.readouterr().err[-2000:]
     a = np.load(os.path.join(out, "sweep", "result.npz"))
@@ -161,8 +161,8 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, said", [
     (["--grid", "h=0,0.001"], ["the processes do not run the same sweep"] * 2),
-    (["--chunk-size", "0"], ["process 1 of this multi-process sweep stopped: ValueError: chunk_size must be >= 1",
-                             "chunk_size must be >= 1"]),
+    (["--chunk-size", "0"], ["process 1 of this multi-process sweep stopped: InputError: chunk_size must be a whole "
+                             "number >= 1", "chunk_size must be a whole number >= 1"]),
 ])
 def test_processes_that_disagree_are_refused(tmp_path, extra, said):
     """Process 1 given another grid, or a value that only it refuses while planning: both
@@ -187,7 +187,7 @@ def test_processes_that_disagree_are_refused(tmp_path, extra, said):
     (["--print-config", "--coordinator", "127.0.0.1:1"], "together"),
 ])
 def test_cli_process_options_refused(tmp_path, capsys, extra, msg):
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     assert main(["sweep", *CLI_GRID, "--out", str(tmp_path / "o"), *extra]) == 2
     assert msg in capsys.readouterr().err

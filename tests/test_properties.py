@@ -147,7 +147,7 @@ def _compiler_cases():
     """``{name: (function, args)}``: programs the suite compiles with loop emitters
     (tests/conftest.py): a contact lost and regained, the full model (its sincos), a reverse-mode
     gradient and a sweep's metrics (the board runs the same right-hand side)."""
-    from cfc_jax._sweep import rollout_metrics
+    from cfc_jax._metrics import rollout_metrics
 
     p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
     q = cfc_jax.paper_params()
@@ -177,10 +177,10 @@ def test_the_tests_compiler_computes_what_users_get():
     # program, lowered once, compiled both ways.
     if "--xla_cpu_use_fusion_emitters=false" not in os.environ.get("XLA_FLAGS", ""):
         pytest.skip("this run compiles with the default emitters (CFC_JAX_TEST_DEFAULT_XLA=1 or XLA_FLAGS)")
-    from cfc_jax._sweep import _compiler_options
+    from cfc_jax._compile import compiler_options as _compiler_options
 
     # simulate compiles with cfc_jax.compiler_options() (512-bit vectors on AVX-512 CPUs), and
-    # the sweep's program with options of its own (cfc_jax._sweep._compiler_options)
+    # the sweep's program with options of its own (cfc_jax.compiler_options with the model and dtype)
     users = {**USERS_XLA, **cfc_jax.compiler_options()}
     sweep_users = {**USERS_XLA, **_compiler_options("reduced", jnp.float64)}
     cases = [(name, f, args, users) for name, (f, args) in _compiler_cases().items()]

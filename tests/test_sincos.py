@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import cfc_jax
+from cfc_jax import _arm as man
 from cfc_jax import _closed_loop, _integrators
-from cfc_jax import _manipulator as man
 
 _sincos = jax.jit(cfc_jax.sincos)
 

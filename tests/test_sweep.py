@@ -68,14 +68,14 @@ def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
     # with the suite's cheaper settings, under which bit equality would be easier to get;
     # "one step per iteration": the step loop as it runs without loop kernels (UNROLL is
     # used only where they are on, as in this suite)
-    from cfc_jax import _sweep
+    from cfc_jax import _metrics, _sweep
 
     if compiler == "one step per iteration":
-        monkeypatch.setattr(_sweep, "UNROLL", 1)
+        monkeypatch.setattr(_metrics, "UNROLL", 1)
         monkeypatch.setattr(_sweep, "_COMPILED", {})
     if compiler == "users":
-        chosen = _sweep._compiler_options
-        monkeypatch.setattr(_sweep, "_compiler_options", lambda m, d, *a: {**USERS_XLA, **chosen(m, d, *a)})
+        chosen = cfc_jax.compiler_options
+        monkeypatch.setattr(_sweep, "compiler_options", lambda m, d, *a: {**USERS_XLA, **chosen(m, d, *a)})
         monkeypatch.setattr(_sweep, "_COMPILED", {})
     p = cfc_jax.case_study_params()
     grid = dict(k_k=np.linspace(0.0, 5000.0, 5), k_e=np.array([500.0, 1000.0, 2000.0, 3000.0]), h=np.array([-0.005, -0.05]))
@@ -209,7 +209,7 @@ def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
     import jax
     import jax.numpy as jnp
 
-    from cfc_jax import _compile, _sweep
+    from cfc_jax import _compile
 
     def f(c):
         return {"y": jnp.sin(c["x"]) * 2.0}
@@ -218,9 +218,9 @@ def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
     _compile.accepted.cache_clear()
     monkeypatch.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": True})
     try:
-        chosen = _sweep._compiler_options("reduced", jnp.float64, "cpu")
+        chosen = cfc_jax.compiler_options("reduced", jnp.float64, "cpu")
         assert "xla_cpu_no_such_option_anywhere" not in chosen
-        prog = _compile.jit(f, options=lambda: _sweep._compiler_options("reduced", jnp.float64, "cpu"))
+        prog = _compile.jit(f, options=lambda: cfc_jax.compiler_options("reduced", jnp.float64, "cpu"))
         np.testing.assert_array_equal(prog(cols)["y"], jax.jit(f)(cols)["y"])
         with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
             jax.jit(f).lower(cols).compile({"xla_cpu_no_such_option_anywhere": True})
@@ -240,7 +240,7 @@ def test_steps_folded_into_one_update_equal_step_by_step(monkeypatch):
     # between the two steps of an iteration: the defect entered at different steps (x_defect
     # swept, so the mask is batched), the settling window opening at an odd step (1010 steps,
     # from step 909 on), contact lost, and runs diverging.
-    from cfc_jax import _compile, _sweep
+    from cfc_jax import _compile, _metrics, _sweep
 
     monkeypatch.setattr(_compile, "loop_kernels", lambda: True)
     p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0)
@@ -250,7 +250,7 @@ def test_steps_folded_into_one_update_equal_step_by_step(monkeypatch):
                 k_k=np.array([0.0, 24000.0]), k_e=np.array([500.0, 1e5]), h=np.array([-0.002, -0.05]))
     got = {}
     for n in (2, 1):
-        monkeypatch.setattr(_sweep, "UNROLL", n)
+        monkeypatch.setattr(_metrics, "UNROLL", n)
         monkeypatch.setattr(_sweep, "_COMPILED", {})
         got[n] = cfc_jax.sweep(p, grid, t_final=1.01, dt=1e-3, n_save=505, check_stability=False)
     a, b = got[2], got[1]

@@ -34,10 +34,10 @@ def test_vmap_equals_single_runs():
 def test_no_recompile_for_new_values():
     p = cfc_jax.case_study_params()
     cfc_jax.simulate(p, t_final=0.2, dt=1e-3)
-    n = _run._cache_size()
+    n = _run.cache_size()
     for k in (10.0, 700.0, 9000.0):
         r = cfc_jax.simulate(p.replace(k_k=k, k_c=k / 10, h=-k * 1e-6), t_final=0.2, dt=1e-3)
-    assert _run._cache_size() == n
+    assert _run.cache_size() == n
     assert np.isfinite(float(r.xi[-1]))
 
 

@@ -52,7 +52,7 @@ def test_rollout_dataset_single_and_batched():
 
 
 def test_cli_writes_a_netcdf_that_opens_with_coordinates_and_units(tmp_path):
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     out = tmp_path / "s"
     assert main(["sweep", "--out", str(out), "--quiet", "--format", "netcdf", "--grid", "k_k=0:2000:3",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cfc_jax
-from cfc_jax import _sampled
+from cfc_jax import _board as _sampled
 
 # the tool pressed at rest on a flat surface 5 mm below the nominal one until t_c1
 REST = dict(profile="uniform", h=-0.005)
@@ -41,6 +41,13 @@ def test_estimator_is_the_filter_with_its_input_held():
         np.testing.assert_allclose(Phi @ np.array(y0) + Gam * u, y, rtol=1e-9, atol=1e-12)
 
 
+def _on_board(kw: dict) -> dict:
+    """``kw`` with its board settings (``control_period``, ``sensor_period``, ``delay``) as a ``Board``."""
+    named = {k: kw[k] for k in ("control_period", "sensor_period", "delay") if k in kw}
+    rest = {k: v for k, v in kw.items() if k not in named}
+    return {**rest, "board": cfc_jax.Board(**named)} if named else rest
+
+
 def test_sampled_run_converges_to_the_continuous_one_at_first_order():
     # periods n dt -> dt with a fine dt: the deviation from the continuous controller
     # shrinks like the period (zero-order hold: a lag of half a period)
@@ -49,7 +56,7 @@ def test_sampled_run_converges_to_the_continuous_one_at_first_order():
     ref = np.asarray(cfc_jax.simulate(p, **kw).F_en)
     devs = []
     for n in (1, 2, 4):
-        r = cfc_jax.simulate(p, control_period=n * 1e-5, sensor_period=n * 1e-5, **kw)
+        r = cfc_jax.simulate(p, board=cfc_jax.Board(n * 1e-5, n * 1e-5), **kw)
         assert not bool(r.diverged)
         devs.append(float(np.max(np.abs(np.asarray(r.F_en) - ref))))
     rates = np.log2(np.array(devs[1:]) / np.array(devs[:-1]))
@@ -62,7 +69,7 @@ def test_control_is_held_and_delayed_by_whole_periods():
     # the control computed at t_{j-1} from the force measured `delay` periods before that.
     p = _rest(k_FV=0.0, k_FP=0.7, w_f=500.0)
     for delay in (0, 3):
-        r = cfc_jax.simulate(p, **RUN, control_period=1e-3, sensor_period=1e-3, delay=delay)
+        r = cfc_jax.simulate(p, **RUN, board=cfc_jax.Board(1e-3, 1e-3, delay))
         F, U_n = np.asarray(r.F_en), np.asarray(r.U_n)
         j = np.arange(delay + 1, len(F))
         j = j[np.isfinite(U_n[j]) & np.isfinite(F[j - 1 - delay])]  # (the delayed loop may diverge: up to then)
@@ -70,7 +77,7 @@ def test_control_is_held_and_delayed_by_whole_periods():
         np.testing.assert_allclose(U_n[j], 0.7 * (-10.0 - F[j - 1 - delay]), rtol=1e-12, atol=1e-9)
 
 
-BOARD = dict(RUN, control_period=1e-3, sensor_period=1e-4)
+BOARD = dict(RUN, board=cfc_jax.Board(1e-3, 1e-4))
 
 
 def _monte_carlo(sigma_F, keys):
@@ -176,7 +183,7 @@ def test_underestimated_stiffness_destabilizes_where_the_linear_analysis_says():
         else:
             assert hi < edge_wide  # the narrower filter survives a larger underestimate
     # the reduced model is the exact-F_en'' limit: any underestimate has an unstable mode
-    with pytest.warns(cfc_jax._io.CfcWarning, match="underestimated stiffness"):
+    with pytest.warns(cfc_jax.CfcWarning, match="underestimated stiffness"):
         cfc_jax.simulate(_rest(k_e_error=-0.05), t_final=0.1)
     assert any(m[0].real > 0 for m in cfc_jax.modes(_rest(k_e_error=-0.05), "reduced", t_final=1.0))
 
@@ -192,7 +199,7 @@ def test_underestimated_stiffness_destabilizes_where_the_linear_analysis_says():
 ])
 def test_board_settings_are_refused_with_one_line(kw, match):
     with pytest.raises(ValueError, match=match) as e:
-        cfc_jax.simulate(_rest(), **RUN, **kw)
+        cfc_jax.simulate(_rest(), **RUN, **_on_board(kw))
     assert "\n" not in str(e.value)
 
 
@@ -203,21 +210,22 @@ def test_noise_and_models_are_refused_with_one_line():
         (_rest(), dict(model="reduced", control_period=1e-3), "model='full'"),
     ]:
         with pytest.raises(ValueError, match=match) as e:
-            cfc_jax.simulate(p, **{**RUN, **kw})
+            cfc_jax.simulate(p, **_on_board({**RUN, **kw}))
         assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match="sigma_F.*>= 0"):
         _rest(sigma_F=-0.1)
     with pytest.raises(ValueError, match="k_e_error.*> -1"):
         _rest(k_e_error=-1.0)
     # traced noise without a key cannot be refused beforehand: it comes back flagged
-    r = jax.vmap(lambda s: cfc_jax.simulate(_rest(w_f=500.0).replace(sigma_F=s), **RUN, sensor_period=1e-4))(
+    r = jax.vmap(lambda s: cfc_jax.simulate(_rest(w_f=500.0).replace(sigma_F=s), **RUN,
+                                             board=cfc_jax.Board(sensor_period=1e-4)))(
         jnp.array([0.0, 0.05]))
     assert not bool(r.diverged[0]) and bool(r.diverged[1]) and float(r.t_diverged[1]) == 0.0
 
 
 def test_sweep_runs_the_board_and_agrees_with_simulate():
     p = _rest()
-    board = dict(control_period=1e-3, sensor_period=1e-4)
+    board = dict(board=cfc_jax.Board(1e-3, 1e-4))
     w = np.array([300.0, 600.0])
     res = cfc_jax.sweep(p, {"w_f": w}, model="full", t_final=0.5, dt=1e-4, n_save=50, progress=False, **board)
     for i, wf in enumerate(w):
@@ -230,7 +238,7 @@ def test_sweep_runs_the_board_and_agrees_with_simulate():
 
 
 def test_cli_runs_the_board_from_set(tmp_path):
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     out = tmp_path / "run"
     rc = main(["simulate", "--out", str(out), "--quiet", "--set", "model=full", "--set", "t_final=0.5",
@@ -242,7 +250,7 @@ def test_cli_runs_the_board_from_set(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["scenario"]["control_period"] == 1e-3 and s["scenario"]["seed"] == 3
     r = cfc_jax.simulate(_rest(w_f=500.0, sigma_F=0.05), model="full", t_final=0.5, dt=1e-4,
-                         control_period=1e-3, sensor_period=1e-4, key=jax.random.key(3))
+                         board=cfc_jax.Board(1e-3, 1e-4), key=jax.random.key(3))
     np.testing.assert_allclose(s["full"]["end_steady"]["F_en"],
                                float(np.mean(np.asarray(r.F_en)[np.asarray(r.t) >= 0.45 - 1e-9])), rtol=1e-9)
 
@@ -252,7 +260,7 @@ def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys()
     p = cfc_jax.paper_params(w_f=500.0, sigma_F=0.05, t_c1=0.0, x_defect=0.225)
     cost = cfc_jax.tracking_cost(w_F=1.0, w_xi=1e4)
     scen = {"k_e_error": np.array([-0.2, 0.2])}
-    board = dict(control_period=1e-3, sensor_period=1e-4)
+    board = dict(board=cfc_jax.Board(1e-3, 1e-4))
     kw = dict(model="full", t_final=0.2, save_every=10)
     # (Adam: no line search to compile, half the time of L-BFGS here)
     res = cfc_jax.optimize_gains(p, cost, gains=("k_k", "k_c", "w_f"), scenarios=scen, steps=2,
@@ -272,8 +280,8 @@ def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys()
 @pytest.mark.parametrize("mismatch", [{}, dict(arm_error=0.2, payload=0.3, k_e_error=-0.1)])
 def test_continuous_acceleration_is_the_plant_under_the_torques(mismatch):
     # the continuous model's one-expression acceleration against eq (1) driven by control_law
+    from cfc_jax import _arm as man
     from cfc_jax import _closed_loop as cl
-    from cfc_jax import _manipulator as man
 
     p = cfc_jax.paper_params(eps_friction=1e-3, **mismatch)
     x = cl.FullState(*(jnp.array(v) for v in (1.0, -1.1, 0.05, -0.03, -9.0, 3.0)))
@@ -294,15 +302,15 @@ def test_settings_a_review_found_refused_or_ignored_are_taken():
     assert cfc_jax.max_stable_dt(_rest(w_f=500.0), "full", "euler", t_final=0.5, sampled=True)[0] > 1e-3
     # noise that varies by scenario needs keys, as noise in the base parameters does
     with pytest.raises(ValueError, match="needs a key"):
-        cfc_jax.optimize_gains(_rest(), cfc_jax.tracking_cost(1.0, 1e4), scenarios={"sigma_F": np.array([0.0, 0.05])},
-                               model="full", t_final=0.5, control_period=1e-3, sensor_period=1e-4, _plan_only=True)
+        cfc_jax.plan_optimize(_rest(), cfc_jax.tracking_cost(1.0, 1e4), scenarios={"sigma_F": np.array([0.0, 0.05])},
+                              model="full", t_final=0.5, board=cfc_jax.Board(1e-3, 1e-4))
     # the reduced model says that it ignores the arm
-    with pytest.warns(cfc_jax._io.CfcWarning, match="no arm"):
+    with pytest.warns(cfc_jax.CfcWarning, match="no arm"):
         cfc_jax.simulate(_rest(payload=0.2), t_final=0.1)
 
 
 def test_cli_both_models_with_noise_runs_the_reduced_one_noise_free(tmp_path):
-    from cfc_jax._cli import main
+    from cfc_jax.cli import main
 
     rc = main(["simulate", "--out", str(tmp_path / "both"), "--quiet", "--set", "model=both", "--set", "t_final=0.5",
                "--set", "sensor_period=1e-4", "--set", "control_period=1e-3", "--set", "sigma_F=0.05",

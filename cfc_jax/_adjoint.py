@@ -45,7 +45,7 @@ def rk4_adjoint(f, parts, p, t, x, dt):
     ``dt`` are computed only where they are needed (``symbolic_zeros``), those of ``p`` only
     for the fields that carry a derivative. Full model, B 256, 2000 steps, f64, raced in one
     process against JAX's derivative of the same checkpointed step: 1.06-1.25x faster (reverse
-    mode 4.1-4.9x -> 3.9-4.2x a forward rollout; BENCHMARKS.md, eleventh session). The same
+    mode 4.1-4.9x -> 3.9-4.2x a forward rollout; ``benchmarks/gradients.py``). The same
     values as JAX's derivative of ``rk4`` to round-off (``tests/test_integrators.py``).
 
     ``parts``: ``None``, or ``(pre(p, t, y) -> aux, post(p, t, y, aux) -> y')`` with

@@ -56,7 +56,7 @@ def trig_isolated(q1, q2, token) -> Trig:
     conditional: the first one computes the reduction and the two kernels of each angle once,
     the second applies the quadrants and the angle-sum identities once. Measured on the full
     model (B 4096, 2 host devices, f64): 1.9x faster than without them (9.0 against 4.7 M/s)
-    (BENCHMARKS.md). Under ``vmap`` over ``token`` the conditionals become selects (correct,
+    (``benchmarks/throughput.py``). Under ``vmap`` over ``token`` the conditionals become selects (correct,
     no gain).
     """
     pred = jnp.isfinite(token)

@@ -308,17 +308,17 @@ SIGNALS = {"reduced": reduced_signals}
 # A model's derivative in two parts, ``(pre(p, t, x) -> aux, post(p, t, x, aux) -> x')``, for
 # ``rk4_adjoint``: each stage's transpose takes ``aux`` from the stage's recomputation instead
 # of evaluating it again (the full model's trigonometry: the transposed stage 1323 -> 1063
-# operations; reverse mode 1.01-1.02x faster, BENCHMARKS.md eleventh session).
+# operations; reverse mode 1.01-1.02x faster, ``benchmarks/gradients.py``).
 PARTS = {"full": (full_trig, full_given_trig)}
 # What reverse mode keeps of each right-hand side evaluation (``jax.checkpoint`` policies;
 # None: no checkpoint around it). The full model keeps its trigonometry and recomputes the
 # rest when it transposes a stage: the stage scan then stacks six residuals per stage
 # instead of ~80 (full model, B 256, 2000 steps, f64: reverse mode 0.58 -> 0.47 s against a
-# 0.08 s rollout, BENCHMARKS.md). The reduced model's evaluation is cheap as it is.
+# 0.08 s rollout, ``benchmarks/gradients.py``). The reduced model's evaluation is cheap as it is.
 REMAT_POLICY = {"reduced": None, "full": jax.checkpoint_policies.save_only_these_names("trig")}
 # With paired stages (``rk4(..., pair_stages=True)``, whose stage input's cotangent is computed
 # once) the transpose recomputes the trigonometry anyway, and keeping nothing is 1.04x faster
-# in reverse mode (BENCHMARKS.md, seventh session); without pairing, keeping it is 1.07x faster.
+# in reverse mode (``benchmarks/gradients.py``); without pairing, keeping it is 1.07x faster.
 PAIRED_REMAT_POLICY = {"reduced": None, "full": jax.checkpoint_policies.nothing_saveable}
 # Whether RK4 runs its stages as a scan (the right-hand side compiled once; see ``rk4``):
 # measured faster to compile and to run for the full model, slower to run for the reduced one.

@@ -1,8 +1,8 @@
 """XLA compile options for this machine: what cfc_jax's own programs are compiled with.
 
 XLA's CPU backend asks LLVM for 256-bit vectors even where the CPU has 512-bit ones
-(AVX-512). On the 2-core Intel AVX-512 machine of BENCHMARKS.md ("Fifth session: 512-bit
-vectors"), ``xla_cpu_prefer_vector_width=512`` made the full model's rollout 1.1-1.3x faster in
+(AVX-512). On a 2-core Intel Xeon with AVX-512 (``benchmarks/throughput.py``, docs/benchmarks.md),
+``xla_cpu_prefer_vector_width=512`` made the full model's rollout 1.1-1.3x faster in
 float64 and 1.1x in float32 (B 4096, 2 devices, the same bits), and left the reduced
 model's sweep and the reverse-mode gradient as they were. So cfc_jax asks for 512-bit vectors
 where the CPU has them (``avx512f`` in ``/proc/cpuinfo``), and nowhere else.
@@ -17,7 +17,7 @@ compiles with XLA's defaults unless it is given these, ``jax.jit(f, compiler_opt
 One setting is not a compile option but a process-wide one, read from ``XLA_FLAGS`` when JAX's
 backend starts: ``use_loop_kernels()`` asks XLA's CPU backend to compile each eligible while loop
 (a rollout's, a sweep's) as one kernel instead of running the loop body's operations one by
-one through its thunk executor (BENCHMARKS.md, eighth session).
+one through its thunk executor (``benchmarks/throughput.py``, ``benchmarks/sweep_speed.py``).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def backend_started() -> bool:
 
 def _jaxlib_reads_the_bound() -> bool:
     # the jaxlib releases whose XLA reads the bound from XLA_FLAGS' backend options: measured
-    # on 0.10.2; pyhgf sets it for 0.7 to 0.11 (BENCHMARKS.md, eighth session)
+    # on 0.10.2; pyhgf sets it for 0.7 to 0.11
     try:
         import jaxlib
 
@@ -110,7 +110,8 @@ def use_loop_kernels() -> bool:
     (XLA's ``small_while_loop_hoisting_pass`` takes a loop that accesses fewer bytes than
     ``LOOP_KERNEL_BYTES`` and holds no sort, scatter, custom call, collective or library
     dot), the full model's rollout on 2 devices ran 1.22-1.45x faster, the reduced sweep
-    1.32-1.51x and gradients on one device 1.3-1.8x (BENCHMARKS.md, eighth session).
+    1.32-1.51x and gradients on one device 1.3-1.8x (``benchmarks/throughput.py``,
+    ``benchmarks/sweep_speed.py``, ``benchmarks/gradients.py``).
     Results are the same to round-off (the reduced model's bit for bit in every comparison
     made; the full model's within ~1e-13 relative: LLVM contracts some multiply-adds
     differently). Compiling takes longer: the full model's gradient ~20 %, a sweep's program
@@ -175,7 +176,7 @@ def compiler_options(model: str | None = None, dtype=None, platform: str | None 
     program's; a sweep passes them; ``platform``: its devices', default JAX's default backend).
     Each option is left out where this XLA does not know it; all are with
     ``CFC_JAX_XLA_DEFAULTS=1`` in the environment. Options only change how XLA generates code:
-    results are the same to round-off (bit for bit in every comparison in BENCHMARKS.md).
+    results are the same to round-off (bit for bit in every comparison of docs/benchmarks.md).
 
     Example: ``jax.jit(jax.vmap(run), compiler_options=cfc_jax.compiler_options())``.
     """

@@ -22,12 +22,13 @@ def rk4(f, t, x, dt, k1=None, scan_stages=False, pair_stages=False):
     ``scan_stages``: run the stages as a ``lax.scan`` over the nodes, so that ``f`` is traced
     and compiled once instead of four times. For the full model this compiles in 2.2 s instead
     of 3.6 s (its reverse-mode gradient in 9 s instead of 19 s) and runs faster too; the
-    reduced model's small step runs faster unrolled (BENCHMARKS.md). Same arithmetic either way.
+    reduced model's small step runs faster unrolled (``benchmarks/throughput.py``). Same arithmetic
+    either way.
     ``pair_stages`` (with ``scan_stages``): carry the stages' derivatives, and the state, two
     leaves at a time as complex numbers (``pair_leaves``), so that XLA's CPU backend computes both
     of a pair in one fusion. The full model's two joint accelerations then share their control
-    law: 1.09-1.11x faster forward and 1.06-1.37x faster reverse mode (BENCHMARKS.md, sixth
-    session); the cotangent of each stage's input is computed once (``cotangent_once``).
+    law: 1.09-1.11x faster forward and 1.06-1.37x faster reverse mode (``benchmarks/throughput.py``,
+    ``benchmarks/gradients.py``); the cotangent of each stage's input is computed once (``cotangent_once``).
     Same values to round-off. Worth it where every leaf is batched alike (under
     ``vmap`` a pair is batched if either half is) and only on a CPU (pick it with
     ``pairs_pay()``); ``f`` must return the structure and dtypes of ``x``.
@@ -77,7 +78,7 @@ def cotangent_once(zs, h):
     full model's joint rates) once for each. The tangent here is divided by a run-time one,
     ``1 + 0 h``: XLA does not duplicate a division into several consumers, so the cotangent
     is computed once and read twice (the transposed stage: 1344 -> 752 operations; reverse
-    mode 1.1-1.5x faster, BENCHMARKS.md, seventh session). Identity in value; the tangent
+    mode 1.1-1.5x faster, ``benchmarks/gradients.py``). Identity in value; the tangent
     and cotangent are the same numbers (a division by exactly one, finite ``h``) except
     that XLA's CPU division flushes subnormal parts to zero and turns -0.0 into +0.0, and
     that a non-finite part turns its partner NaN, as complex division does."""

@@ -42,8 +42,8 @@ METRIC_UNITS = {
 BOOL_METRICS = ("settled", "diverged")
 # Steps per iteration of the reduced model's step loop where loops are kernels (``use_loop_kernels``):
 # two ran 1.0-1.3x faster than one (best of each, 1.77 against 2.05 s), the same bits (four: no
-# faster, and +9 s to compile); under XLA's thunk runtime two were 0.92x (BENCHMARKS.md, sixth
-# and eighth sessions). The accumulators are updated once per iteration, from both steps
+# faster, and +9 s to compile); under XLA's thunk runtime two were 0.92x (``benchmarks/sweep_speed.py``).
+# The accumulators are updated once per iteration, from both steps
 # (``_update_accumulators``).
 UNROLL = 2
 
@@ -186,7 +186,7 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
             # are written out first, a loop each (eight per two steps), while values computed
             # inside fuse into the accumulators' loops. The reduced sweep ran 1.18x faster;
             # the state's rounding changes (LLVM contracts multiply-adds in other places), by
-            # 3e-13 relative after 10^4 steps (BENCHMARKS.md, ninth session).
+            # 3e-13 relative after 10^4 steps (``benchmarks/sweep_speed.py``).
             return x_new, sig["c_tau"], (lambda: later(p, t, x, dx)) if later else (lambda: sig)
     else:
         x0, adv, sig_fn = system(p, model=model, integrator=integrator, dt=dt, sampling=sampling, counts=counts,

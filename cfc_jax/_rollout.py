@@ -201,7 +201,7 @@ def integrate(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_ev
         # prevent_cse=False, as for the step: inside a scan there is nothing to protect from
         # XLA's common subexpressions, and with the default XLA compiled the segment's
         # backward pass into other loops, whose transposed stage held 919 operations instead
-        # of 751 (reverse mode 1.1-1.3x faster without, BENCHMARKS.md seventh session)
+        # of 751 (reverse mode 1.1-1.3x faster without, ``benchmarks/gradients.py``)
         segment = jax.checkpoint(segment, prevent_cse=False)
     bad0, t_bad0 = start_flags(p, sampling, dtype)
     init = (x0, bad0, t_bad0, jnp.array(0, jnp.int32))

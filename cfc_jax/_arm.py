@@ -211,12 +211,12 @@ def reachable(p: Params, x, y) -> np.ndarray:
     return (r < l1 + l2) & (r > np.abs(l1 - l2))
 
 
-def model_error_torques(p: Params, tr: Trig, w1, w2, r1, r2, qh1, qh2):
+def model_error_torques(a: Params, ah: Params, tr: Trig, w1, w2, r1, r2, qh1, qh2):
     """``(M_hat - M) r + C_hat(q, q') q_hat' - C(q, q') q' + (F_hat - F) + (G_hat - G)`` [N m]: what
-    the controller's copy of the arm (``controller_arm``) gets wrong at joint accelerations
-    ``r`` and the joint rates ``q_hat'`` it believes in, written out for the two-link arm (the
-    differences of ``a1..a7`` first, so that without mismatch every term is an exact zero)."""
-    a, ah = plant_arm(p), controller_arm(p)
+    the controller's copy of the arm ``ah`` (``controller_arm``) gets wrong against the plant's
+    ``a`` (``plant_arm``) at joint accelerations ``r`` and the joint rates ``q_hat'`` it believes
+    in, written out for the two-link arm (the differences of ``a1..a7`` first, so that without
+    mismatch every term is an exact zero)."""
     d1, d2, d3 = ah.a1 - a.a1, (ah.a2 - a.a2) * tr.c21, ah.a3 - a.a3
     e1 = (d1 * r1 + d2 * r2 - tr.s21 * w2 * (ah.a2 * qh2 - a.a2 * w2) + (ah.a4 - a.a4) * w1
           + (ah.a6 - a.a6) * tr.c1)
@@ -248,7 +248,7 @@ class Arm(Protocol):
     def coriolis_times(self, p: Params, kin, w1, w2, z1, z2): ...
     def viscous(self, p: Params, w1, w2): ...
     def gravity(self, p: Params, kin): ...
-    def model_error_torques(self, p: Params, kin, w1, w2, r1, r2, qh1, qh2): ...
+    def model_error_torques(self, plant: Params, model: Params, kin, w1, w2, r1, r2, qh1, qh2): ...
     def plant(self, p: Params) -> Params: ...
     def controller_model(self, p: Params) -> Params: ...
     def inverse_kinematics(self, p: Params, x, y): ...

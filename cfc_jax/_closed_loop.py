@@ -224,12 +224,13 @@ def continuous_acceleration(p: Params, tr: Trig, w1, w2, c: ControlTerms, lam_ta
     ``q'' = r + M^-1 [(M_hat - M) r + C_hat q_hat' - C q' + (F_hat - F) + (G_hat - G) + J^T (F_C + lambda)]``
     (the same as ``arm_acceleration(torques(...))``; without mismatch the differences vanish and
     this is eq (31) joint-wise, with fewer operations per step)."""
+    a, ah = arm.plant(p), arm.controller_model(p)
     j11, j12, j21, j22 = arm.jacobian(p, tr)
     f_tau, f_n = c.FC_tau + lam_tau, c.FC_n + lam_n
-    e1, e2 = arm.model_error_torques(p, tr, w1, w2, c.r1, c.r2, c.qh1, c.qh2)
+    e1, e2 = arm.model_error_torques(a, ah, tr, w1, w2, c.r1, c.r2, c.qh1, c.qh2)
     b1 = e1 + j11 * f_tau + j21 * f_n
     b2 = e2 + j12 * f_tau + j22 * f_n
-    m1, m2 = arm.mass_solve(arm.plant(p), tr, b1, b2)
+    m1, m2 = arm.mass_solve(a, tr, b1, b2)
     return c.r1 + m1, c.r2 + m2
 
 

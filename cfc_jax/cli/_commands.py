@@ -11,7 +11,6 @@ import time
 import jax
 import jaxlib
 import numpy as np
-from matplotlib.figure import Figure
 
 from .._board import Board, asks_for_board
 from .._board import plan as plan_board
@@ -24,7 +23,6 @@ from .._io import atomic_write, check_folder, code_version, package_version, ver
 from .._metrics import settled
 from .._optimize import optimize_gains, plan_optimize
 from .._planning import check_workspace, plan_steps, resolve_dt, rollout_bytes
-from .._plots import fig14
 from .._processes import start_processes
 from .._rollout import simulate
 from .._sweep import plan_everywhere, sweep
@@ -182,6 +180,8 @@ def simulate_cmd(args, raw, scn) -> dict:
     summary["closed_form"] = {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en),
                               "tau": float(ss.tau), "in_contact": bool(ss.in_contact)}
     plot = os.path.join(args.out, "fig14.png")
+    from .._plots import fig14  # matplotlib where a plot is drawn (see _xi_plot)
+
     fig14(runs.get("full", runs.get("reduced")), runs.get("reduced") if "full" in runs else None, path=plot)
     summary["plot"] = plot
     any_unsettled = not all(summary[m]["settled"] for m in models)
@@ -216,6 +216,10 @@ def base_is_paper(raw) -> bool:
 
 
 def _xi_plot(path, grid, names, sim, cf):
+    # matplotlib where a plot is drawn: importing it costs every command ~0.7 s of start-up
+    # (python -X importtime), ``--help`` and ``info`` included
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(11, 4), layout="constrained")
     axs = fig.subplots(1, 2)
     for ax, data, title in ((axs[0], sim, "simulated"), (axs[1], cf, "closed form")):

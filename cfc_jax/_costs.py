@@ -85,23 +85,23 @@ def tracking_cost(w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None) -> Tracki
     return TrackingCost(w_F, w_xi, w_u, t_start, t_end)
 
 
-def aggregate_losses(losses, ok, how: str, alpha: float):
-    """The scenarios' ``losses`` ``(S,)`` where ``ok`` aggregated by ``how`` (``AGGREGATES``):
+def aggregate_losses(losses, ok, aggregate: str, alpha: float):
+    """The scenarios' ``losses`` ``(S,)`` where ``ok`` aggregated by ``aggregate`` (``AGGREGATES``):
     their mean, the worst, or the mean of the worst ``ceil(alpha S)`` (CVaR)."""
     okf = ok.astype(losses.dtype)
     safe = jnp.where(ok, losses, 0.0)
-    if how == "mean":
+    if aggregate == "mean":
         return jnp.sum(safe) / jnp.maximum(jnp.sum(okf), 1.0)
-    if how == "worst":
+    if aggregate == "worst":
         return jnp.max(jnp.where(ok, losses, -jnp.inf))
-    if how == "cvar":
+    if aggregate == "cvar":
         # mean of the worst ceil(alpha * S) healthy scenarios
         n = losses.shape[0]
         k = max(1, math.ceil(alpha * n))
         top = jax.lax.top_k(jnp.where(ok, losses, -jnp.inf), k)[0]
         topok = jnp.isfinite(top)
         return jnp.sum(jnp.where(topok, top, 0.0)) / jnp.maximum(jnp.sum(topok.astype(top.dtype)), 1.0)
-    check_choice("aggregate", how, AGGREGATES)
+    check_choice("aggregate", aggregate, AGGREGATES)
 
 
 def check_names(names, what):

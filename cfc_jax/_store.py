@@ -118,9 +118,9 @@ def open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, 
                     detail.append(f"{k} ({old_id.get(k)!r} there, {identity.get(k)!r} now)")
             hint = ""
             if "xla_loop_kernels" in keys:
-                how = ("on (cfc_jax.use_loop_kernels() before any JAX work)" if old_id.get("xla_loop_kernels")
+                setting = ("on (cfc_jax.use_loop_kernels() before any JAX work)" if old_id.get("xla_loop_kernels")
                        else "off (CFC_JAX_LOOP_KERNELS=0 in the environment)")
-                hint = f" To resume it, compile as it was: loop kernels {how}."
+                hint = f" To resume it, compile as it was: loop kernels {setting}."
             raise InputError(
                 f"{out} holds a different sweep: it differs in {'; '.join(detail)}.{hint} "
                 "Use another folder, or force=True (--force) to start over."

@@ -79,25 +79,25 @@ def prepare_out(out: str, scenario_toml: str, force: bool) -> None:
     atomic_write(os.path.join(out, "VERSION"), version_text())
 
 
-def simulate_models(args, raw, scn) -> tuple:
+def simulate_models(args, raw, scenario) -> tuple:
     """``--model``, else the scenario's model if it names one, else both (section 5.2's comparison)."""
-    name = args.model if args.model is not None else (scn["model"] if "model" in raw else "both")
+    name = args.model if args.model is not None else (scenario["model"] if "model" in raw else "both")
     return tuple(MODELS) if name == "both" else (name,)
 
 
-def board_for(p, scn, model):
+def board_for(p, scenario, model):
     """``(params, board settings)`` of one model's run. With ``model = "both"`` the board and
     the noise go to the full model; the reduced one, the continuous exact-cancellation limit,
     runs without them as the reference."""
-    if scn["model"] == "both" and model != "full":
+    if scenario["model"] == "both" and model != "full":
         return p.replace(sigma_F=0.0, sigma_q=0.0), {}
-    return p, board_settings(scn)
+    return p, board_settings(scenario)
 
 
-def precheck(args, raw, scn) -> None:
+def precheck(args, raw, scenario) -> None:
     """Everything that can be refused, refused before the output folder is touched."""
-    p = build_params(scn)
-    if args.command == "sweep" and not scn["grid"]:
+    p = build_params(scenario)
+    if args.command == "sweep" and not scenario["grid"]:
         raise UsageError("sweep needs a grid: --grid NAME=start:stop:count (or a [grid] table in --config).")
     if args.command == "sweep" and getattr(args, "format", "npz") == "netcdf":
         try:
@@ -105,27 +105,27 @@ def precheck(args, raw, scn) -> None:
             import xarray  # noqa: F401
         except ImportError:
             raise UsageError(f"--format netcdf needs xarray and scipy: {INSTALL}.") from None
-    if args.command != "simulate" and scn["model"] == "both":
+    if args.command != "simulate" and scenario["model"] == "both":
         raise UsageError(f"model = 'both' is for simulate; {args.command} runs one model ('reduced' or 'full').")
     if args.command == "simulate":
-        for m in simulate_models(args, raw, scn):
-            _precheck_simulate(p, scn, m)
+        for m in simulate_models(args, raw, scenario):
+            _precheck_simulate(p, scenario, m)
     if args.command == "sweep":  # the sweep's own checks, nothing computed or written
-        plan_everywhere(p, _grid(scn), out=os.path.join(args.out, "sweep"), **_sweep_settings(args, scn))
+        plan_everywhere(p, _grid(scenario), out=os.path.join(args.out, "sweep"), **_sweep_settings(args, scenario))
     if args.command == "optimize":
-        plan_optimize(**_optimize_settings(scn))
+        plan_optimize(**_optimize_settings(scenario))
 
 
-def _precheck_simulate(p, scn, model: str) -> None:
-    q, settings = board_for(p, scn, model)
+def _precheck_simulate(p, scenario, model: str) -> None:
+    q, settings = board_for(p, scenario, model)
     board = settings.get("board", Board())
-    dt = resolve_dt(q, model, scn["integrator"], scn["t_final"], scn.get("dt", "auto"), True,
+    dt = resolve_dt(q, model, scenario["integrator"], scenario["t_final"], scenario.get("dt", "auto"), True,
                     asks_for_board(model, board))  # refuses a step beyond the stability bound
-    t_final, n_steps, _, _ = plan_steps(scn["t_final"], dt, 1)
+    t_final, n_steps, _, _ = plan_steps(scenario["t_final"], dt, 1)
     plan_board(q, model, dt, t_final, board, settings.get("key"))
     check_memory(rollout_bytes("full", n_steps + 1), "the saved samples", "use a larger dt or a shorter t_final")
     if model == "full":
-        check_workspace(p, scn["t_final"])
+        check_workspace(p, scenario["t_final"])
 
 
 def set_precision(args):
@@ -147,17 +147,17 @@ def _window_mean(r, t0, t1):
     return {k: float(np.mean(np.asarray(getattr(r, k))[m])) for k in ("xi", "F_err", "F_en")}
 
 
-def simulate_cmd(args, raw, scn) -> dict:
+def simulate_cmd(args, raw, scenario) -> dict:
     """Run the scenario's model(s), plot Fig 14, and summarize the end against the closed form."""
-    p = build_params(scn)
-    models = simulate_models(args, raw, scn)
-    runs, summary = {}, {"scenario": scn, "dtype": "float32" if args.float32 else "float64",
+    p = build_params(scenario)
+    models = simulate_models(args, raw, scenario)
+    runs, summary = {}, {"scenario": scenario, "dtype": "float32" if args.float32 else "float64",
                          "jax": jax.__version__, "version": package_version(), "code": code_version()}
-    t_end = scn["t_final"]
+    t_end = scenario["t_final"]
     for m in models:
         t0 = time.perf_counter()
-        q, board = board_for(p, scn, m)
-        r = simulate(q, model=m, t_final=t_end, dt=scn.get("dt", "auto"), integrator=scn["integrator"],
+        q, board = board_for(p, scenario, m)
+        r = simulate(q, model=m, t_final=t_end, dt=scenario.get("dt", "auto"), integrator=scenario["integrator"],
                      save_every=None, **board)
         jax.block_until_ready(r)
         runs[m] = r
@@ -275,22 +275,22 @@ def is_lead() -> bool:
     return jax.process_index() == 0
 
 
-def _grid(scn) -> dict:
-    return {k: np.asarray(v) for k, v in scn["grid"].items()}
+def _grid(scenario) -> dict:
+    return {k: np.asarray(v) for k, v in scenario["grid"].items()}
 
 
-def _sweep_settings(args, scn) -> dict:
+def _sweep_settings(args, scenario) -> dict:
     """``sweep``'s (and ``plan_sweep``'s) settings from the scenario and the options."""
-    return dict(model=scn["model"], t_final=scn["t_final"], dt=scn.get("dt"), chunk_size=args.chunk_size,
-                integrator=scn["integrator"], **board_settings(scn))
+    return dict(model=scenario["model"], t_final=scenario["t_final"], dt=scenario.get("dt"), chunk_size=args.chunk_size,
+                integrator=scenario["integrator"], **board_settings(scenario))
 
 
-def sweep_cmd(args, raw, scn) -> dict:
+def sweep_cmd(args, raw, scenario) -> dict:
     """Run the grid (resumable in ``--out/sweep``), plot ``xi_ss`` against its closed form, summarize."""
-    p = build_params(scn)
-    grid = _grid(scn)
+    p = build_params(scenario)
+    grid = _grid(scenario)
     res = sweep(p, grid, out=os.path.join(args.out, "sweep"), progress=None if not args.quiet else False,
-                **_sweep_settings(args, scn))
+                **_sweep_settings(args, scenario))
     if not is_lead():
         mine = {"process": jax.process_index(), "processes": jax.process_count(),
                 "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
@@ -311,7 +311,7 @@ def sweep_cmd(args, raw, scn) -> dict:
         i = np.unravel_index(np.argmax(np.where(usable, dev, -np.inf)), dev.shape)
         largest = {"value": float(dev[i]), "at": {k: float(grid[k][j]) for k, j in zip(names, i)}}
     summary = {
-        "scenario": scn, "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
+        "scenario": scenario, "n_combinations": res.info["n_combinations"], "computed": res.info["computed"],
         "wall_s": res.info["wall_s"], "dt": res.info["dt"], "n_diverged": int(res.diverged.sum()),
         "n_not_settled": int((~res.settled & ~res.diverged).sum()),
         "diverged": [{k: float(grid[k][j]) for k, j in zip(names, d)} | {"t": float(res.t_diverged[tuple(d)])}
@@ -343,26 +343,26 @@ def sweep_cmd(args, raw, scn) -> dict:
     return summary
 
 
-def _optimize_settings(scn) -> dict:
+def _optimize_settings(scenario) -> dict:
     """``optimize_gains``' (and ``plan_optimize``'s) arguments from the scenario: the tracking
     cost of ``[optimize]``, its gains, scenarios and steps, and with noise the expected cost
     over ``n_keys`` keys drawn from the seed."""
-    o = scn["optimize"]
+    o = scenario["optimize"]
     cost = tracking_cost(o.get("w_F", 1.0), o.get("w_xi", 2.4e7), o.get("w_u", 0.0),
-                         t_start=o.get("t_start", 3.5 if scn["t_final"] > 4 else 0.0))
+                         t_start=o.get("t_start", 3.5 if scenario["t_final"] > 4 else 0.0))
     scenarios = {k: np.asarray(v) for k, v in o.get("scenarios", {}).items()} or None
-    settings = board_settings(scn)
+    settings = board_settings(scenario)
     key = settings.pop("key", None)
     if key is not None:
         settings["keys"] = jax.random.split(key, int(o.get("n_keys", 4)))
-    return dict(params=build_params(scn), cost=cost, gains=tuple(o.get("gains", ["k_k", "k_c"])), model=scn["model"],
-                scenarios=scenarios, steps=int(o.get("steps", 15)), t_final=scn["t_final"], dt=scn.get("dt", "auto"),
+    return dict(params=build_params(scenario), cost=cost, gains=tuple(o.get("gains", ["k_k", "k_c"])), model=scenario["model"],
+                scenarios=scenarios, steps=int(o.get("steps", 15)), t_final=scenario["t_final"], dt=scenario.get("dt", "auto"),
                 aggregate=o.get("aggregate", "mean"), **settings)
 
 
-def optimize_cmd(args, raw, scn) -> dict:
+def optimize_cmd(args, raw, scenario) -> dict:
     """Optimize the gains (resumable from ``--out/optimize_checkpoint.npz``) and summarize."""
-    settings = _optimize_settings(scn)
+    settings = _optimize_settings(scenario)
     gains, steps = settings["gains"], settings["steps"]
     history = []
 
@@ -374,7 +374,7 @@ def optimize_cmd(args, raw, scn) -> dict:
     done = res.info["resumed_from_step"]
     hist = [{"step": i + 1, "loss": float(v), **{g: float(res.gain_history[g][i]) for g in gains}}
             for i, v in enumerate(res.loss_history)]
-    summary = {"scenario": scn, "gains": res.gains, "loss": res.loss, "grad_norm": res.grad_norm, "steps": steps,
+    summary = {"scenario": scenario, "gains": res.gains, "loss": res.loss, "grad_norm": res.grad_norm, "steps": steps,
                "steps_done": res.info["steps_done"], "stopped": res.info["stopped"], "resumed_from_step": done,
                "diverged_scenarios": res.diverged.tolist(), "excluded_at_start": res.info["excluded_at_start"],
                "history": hist, "code": res.info["code"]}

@@ -45,22 +45,22 @@ def run_command(args) -> dict:
         check_process_args(args)
         if not args.print_config:
             join_processes(args)  # before any JAX work, which reading the scenario may start
-    raw, scn = scenario_from_args(args)
+    raw, scenario = scenario_from_args(args)
     if args.command == "simulate":  # record what runs, so --config out/scenario.toml reruns it
-        models = simulate_models(args, raw, scn)
-        scn["model"] = models[0] if len(models) == 1 else "both"
-        raw["model"] = scn["model"]
-    text = to_toml(scn)
+        models = simulate_models(args, raw, scenario)
+        scenario["model"] = models[0] if len(models) == 1 else "both"
+        raw["model"] = scenario["model"]
+    text = to_toml(scenario)
     if args.print_config:
         print(text, end="")
         return {}
     set_precision(args)
-    precheck(args, raw, scn)
+    precheck(args, raw, scenario)
     if args.command == "sweep":  # process 0 alone writes --out; its refusal stops every process
         shared(lambda: prepare_out(args.out, text, args.force), "sweep")
     else:
         prepare_out(args.out, text, args.force)
-    return COMMANDS[args.command](args, raw, scn)
+    return COMMANDS[args.command](args, raw, scenario)
 
 
 def _finish(args, summary: dict) -> None:

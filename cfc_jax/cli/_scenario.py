@@ -129,18 +129,18 @@ def parse_axis(name: str, text) -> list:
     return [float(v) for v in vals]
 
 
-def apply_set(scn: dict, assignment: str) -> None:
+def apply_set(scenario: dict, assignment: str) -> None:
     """Apply one ``--set name=value`` (top-level keys, ``Params`` fields, ``optimize.key``)."""
     if "=" not in assignment:
         raise ScenarioError(f"--set {assignment!r}: expected name=value.")
     name, text = (s.strip() for s in assignment.split("=", 1))
     value = parse_value(text)
     if name in TOP:
-        scn[name] = value
+        scenario[name] = value
     elif name.startswith("optimize."):
-        scn.setdefault("optimize", {})[name.split(".", 1)[1]] = value
+        scenario.setdefault("optimize", {})[name.split(".", 1)[1]] = value
     elif name in FIELDS:
-        scn.setdefault("params", {})[name] = value
+        scenario.setdefault("params", {})[name] = value
     else:
         raise ScenarioError(f"--set: unknown name {name!r}." + _close(name, (*TOP, *FIELDS)))
 
@@ -155,12 +155,12 @@ def resolve(raw: dict) -> dict:
             raise ScenarioError(f"[{sec}] must be a table (name = value lines under [{sec}]), got {raw[sec]!r}.")
     if "scenarios" in raw.get("optimize", {}) and not isinstance(raw["optimize"]["scenarios"], dict):
         raise ScenarioError(f"[optimize.scenarios] must be a table, got {raw['optimize']['scenarios']!r}.")
-    scn: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4"}
+    scenario: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4"}
     for k, typ in TOP.items():
         if k in raw:
             v = raw[k]
             if k == "dt" and v == "auto":  # a step inside the stability bound, picked by the run
-                scn[k] = v
+                scenario[k] = v
                 continue
             if typ is float:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -173,10 +173,10 @@ def resolve(raw: dict) -> dict:
                     raise ScenarioError(f"{k} must be a whole number >= 0, got {v!r}.")
             elif not isinstance(v, str):
                 raise ScenarioError(f"{k} must be a string, got {v!r}.")
-            scn[k] = v
+            scenario[k] = v
     for key, choices in (("model", MODEL_CHOICES), ("base", tuple(BASES)), ("integrator", tuple(INTEGRATORS))):
-        if scn[key] not in choices:
-            raise ScenarioError(f"{key} must be one of {choices}, got {scn[key]!r}." + _close(str(scn[key]), choices))
+        if scenario[key] not in choices:
+            raise ScenarioError(f"{key} must be one of {choices}, got {scenario[key]!r}." + _close(str(scenario[key]), choices))
     params = dict(raw.get("params", {}))
     for k, v in params.items():
         if k not in FIELDS:
@@ -188,8 +188,8 @@ def resolve(raw: dict) -> dict:
             raise ScenarioError(f"parameter {k} [{UNITS[k]}] must be a number, got {v!r}.")
         else:
             params[k] = float(v)
-    scn["params"] = params
-    params_obj = build_params(scn)  # validates values, naming the field
+    scenario["params"] = params
+    params_obj = build_params(scenario)  # validates values, naming the field
     del params_obj
     grid = {}
     for k, v in raw.get("grid", {}).items():
@@ -197,10 +197,10 @@ def resolve(raw: dict) -> dict:
             raise ScenarioError(f"grid names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
         grid[k] = parse_axis(k, v)
         try:
-            build_params(scn).replace(**{k: np.asarray(grid[k])})
+            build_params(scenario).replace(**{k: np.asarray(grid[k])})
         except ValueError as e:
             raise ScenarioError(f"grid axis {k}: {e}") from None
-    scn["grid"] = grid
+    scenario["grid"] = grid
     opt = dict(raw.get("optimize", {}))
     for k, v in opt.items():
         if k not in OPTIMIZE:
@@ -226,41 +226,41 @@ def resolve(raw: dict) -> dict:
             raise ScenarioError(f"optimize.scenarios names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
         opt["scenarios"][k] = parse_axis(f"optimize.scenarios.{k}", v)
         try:
-            build_params(scn).replace(**{k: np.asarray(opt["scenarios"][k])})
+            build_params(scenario).replace(**{k: np.asarray(opt["scenarios"][k])})
         except ValueError as e:
             raise ScenarioError(f"optimize.scenarios.{k}: {e}") from None
     sizes = {len(v) for v in opt.get("scenarios", {}).values()}
     if len(sizes) > 1:
         raise ScenarioError(f"optimize.scenarios lists must have one length, got lengths {sorted(sizes)}.")
-    scn["optimize"] = opt
-    return scn
+    scenario["optimize"] = opt
+    return scenario
 
 
-def board_settings(scn: dict) -> dict:
+def board_settings(scenario: dict) -> dict:
     """``simulate``'s board settings from a scenario: ``board = Board(control_period,
     sensor_period, delay)`` where the scenario names any of them and, when any noise is asked
     for (``sigma_F`` or ``sigma_q`` > 0 in ``[params]``, the grid or the optimization's
     scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
-    named = {k: scn[k] for k in ("control_period", "sensor_period", "delay") if k in scn}
+    named = {k: scenario[k] for k in ("control_period", "sensor_period", "delay") if k in scenario}
     kw = {"board": Board(**named)} if named else {}
-    p = build_params(scn)
-    tables = [scn.get("grid", {}), scn.get("optimize", {}).get("scenarios", {})]
+    p = build_params(scenario)
+    tables = [scenario.get("grid", {}), scenario.get("optimize", {}).get("scenarios", {})]
     noisy = float(p.sigma_F) > 0 or float(p.sigma_q) > 0 or any(
         np.any(np.asarray(t.get(k, 0.0)) > 0) for t in tables for k in ("sigma_F", "sigma_q"))
     if noisy:
-        kw["key"] = jax.random.key(int(scn.get("seed", 0)))
+        kw["key"] = jax.random.key(int(scenario.get("seed", 0)))
     return kw
 
 
-def build_params(scn: dict) -> Params:
-    base = BASES[scn.get("base", "paper")]
+def build_params(scenario: dict) -> Params:
+    base = BASES[scenario.get("base", "paper")]
     try:
-        return base(**scn.get("params", {}))
+        return base(**scenario.get("params", {}))
     except ValueError as e:
         raise ScenarioError(str(e)) from None
 
 
-def to_toml(scn: dict) -> str:
+def to_toml(scenario: dict) -> str:
     """The resolved scenario as TOML (what ``--print-config`` shows and every output folder keeps)."""
 
     def val(v):
@@ -274,9 +274,9 @@ def to_toml(scn: dict) -> str:
             return "[" + ", ".join(val(x) for x in v) + "]"
         return str(v)
 
-    lines = [f"{k} = {val(scn[k])}" for k in TOP if k in scn]
+    lines = [f"{k} = {val(scenario[k])}" for k in TOP if k in scenario]
     for sec in SECTIONS:
-        body = scn.get(sec) or {}
+        body = scenario.get(sec) or {}
         flat = {k: v for k, v in body.items() if not isinstance(v, dict)}
         if flat:
             lines += ["", f"[{sec}]"] + [f"{k} = {val(v)}" for k, v in flat.items()]

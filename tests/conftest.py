@@ -55,6 +55,18 @@ def paper():
     return cfc_jax.paper_params()
 
 
+@pytest.fixture
+def fresh_compiler_options(monkeypatch):
+    """cfc_jax.compiler_options computed afresh: XLA's acceptance check of each option (cached
+    per process) cleared before and after, the user's opt-out unset."""
+    from cfc_jax import _compile
+
+    monkeypatch.delenv(_compile.OPT_OUT, raising=False)
+    _compile.accepted.cache_clear()
+    yield
+    _compile.accepted.cache_clear()
+
+
 def pytest_collection_modifyitems(config, items):
     # The longest tests (marked slow) first: with -n 2 the short ones then fill both workers
     # to the end instead of one worker finishing a long test alone (stable: the same order

@@ -1,5 +1,5 @@
 """The controller as it runs on a robot: sampled control, the discrete force filter, delay,
-noise, and a controller whose model of the plant is wrong (issue 11)."""
+noise, and a controller whose model of the plant is wrong."""
 
 import jax
 import jax.numpy as jnp
@@ -294,7 +294,7 @@ def test_continuous_acceleration_is_the_plant_under_the_torques(mismatch):
     np.testing.assert_allclose([float(dx.w1), float(dx.w2)], [float(a) for a in acc], rtol=1e-12)
 
 
-def test_settings_a_review_found_refused_or_ignored_are_taken():
+def test_valid_settings_are_taken_and_unusable_or_ignored_ones_are_named():
     # an overestimated stiffness adds no step limit to the reduced model (its fast mode is
     # stable and not in the reduced equations), and explicit Euler runs the board
     p = _rest(k_e_error=0.05)

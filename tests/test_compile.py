@@ -1,12 +1,14 @@
 """cfc_jax.compiler_options: which XLA options cfc_jax compiles its programs with, and that
 they change only how XLA generates code, not what it computes."""
 
+import json
 import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_python
 
 import cfc_jax
 from cfc_jax import _compile
@@ -15,37 +17,28 @@ AVX512 = frozenset({"fpu", "avx2", "avx512f", "avx512dq"})
 AVX2 = frozenset({"fpu", "avx2", "fma"})
 
 
-@pytest.fixture
-def fresh(monkeypatch):
-    # the acceptance check is cached per process: test it afresh
-    monkeypatch.delenv(_compile.OPT_OUT, raising=False)
-    _compile.accepted.cache_clear()
-    yield monkeypatch
-    _compile.accepted.cache_clear()
-
-
-def test_512_bit_vectors_exactly_where_the_cpu_has_avx512(fresh):
-    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
+def test_512_bit_vectors_exactly_where_the_cpu_has_avx512(monkeypatch, fresh_compiler_options):
+    monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX512)
     w, e = {"xla_cpu_prefer_vector_width": 512}, {"xla_cpu_use_fusion_emitters": False}
     assert cfc_jax.compiler_options() == w
     assert cfc_jax.compiler_options("full", jnp.float64) == w
     assert cfc_jax.compiler_options("reduced", jnp.float64) == {**w, **e}
     assert cfc_jax.compiler_options("reduced", jnp.float32) == w
     assert cfc_jax.compiler_options("reduced", jnp.float64, platform="gpu") == {}
-    fresh.setattr(_compile, "cpu_flags", lambda: AVX2)
+    monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX2)
     assert cfc_jax.compiler_options() == {}
     assert cfc_jax.compiler_options("reduced", "float64") == e
     options = cfc_jax.compiler_options()
     options["x"] = 1  # a new dict each call: a caller's change does not leak into the next
     assert cfc_jax.compiler_options() == {}
-    fresh.setenv(_compile.OPT_OUT, "1")  # the user's opt-out
-    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
+    monkeypatch.setenv(_compile.OPT_OUT, "1")  # the user's opt-out
+    monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX512)
     assert cfc_jax.compiler_options("reduced", jnp.float64) == {}
 
 
-def test_the_emitters_follow_the_dtype_the_program_computes_in(fresh):
+def test_the_emitters_follow_the_dtype_the_program_computes_in(monkeypatch, fresh_compiler_options):
     # a Python float computes in float32 without x64 (the suite runs with x64: both cases)
-    fresh.setattr(_compile, "cpu_flags", lambda: AVX2)
+    monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX2)
     with jax.enable_x64(False):
         assert cfc_jax.compiler_options("reduced", float) == {}
         assert cfc_jax.compiler_options("reduced", jnp.float64) == {}
@@ -62,13 +55,13 @@ def test_cpu_flags_from_cpuinfo_text():
     assert _compile.parse_cpu_flags("") == frozenset()
 
 
-def test_an_unknown_option_is_left_out_alone(fresh):
+def test_an_unknown_option_is_left_out_alone(monkeypatch, fresh_compiler_options):
     assert _compile.accepted((("xla_cpu_prefer_vector_width", 512),))
     assert not _compile.accepted((("xla_cpu_no_such_option_anywhere", True),))
-    fresh.setattr(_compile, "cpu_flags", lambda: AVX512)
-    fresh.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": False})
+    monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX512)
+    monkeypatch.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": False})
     assert cfc_jax.compiler_options("reduced", jnp.float64) == {"xla_cpu_prefer_vector_width": 512}
-    fresh.setattr(_compile, "VECTOR_WIDTH", {"xla_cpu_no_such_option_either": 512})
+    monkeypatch.setattr(_compile, "VECTOR_WIDTH", {"xla_cpu_no_such_option_either": 512})
     assert cfc_jax.compiler_options("reduced", jnp.float64) == {}  # XLA's defaults instead
 
 
@@ -221,27 +214,18 @@ print(json.dumps(dict(before=before, after=after, kernel="xla_cpu_small_call" in
 
 
 def _child(extra_env):
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ)
     # the suite's own flags without any backend options (tests/conftest.py adds the loop-kernel one)
-    env["XLA_FLAGS"] = " ".join(w for w in env.get("XLA_FLAGS", "").split()
-                                if not w.startswith("--xla_backend_extra_options="))
-    env.pop(_compile.LOOP_KERNEL_OPT_OUT, None)
-    env.pop(_compile.OPT_OUT, None)
-    env.update(extra_env)
-    out = subprocess.run([sys.executable, "-c", LOOP_KERNEL_CHILD], capture_output=True, text=True, env=env,
-                         timeout=300)
+    flags = " ".join(w for w in os.environ.get("XLA_FLAGS", "").split()
+                     if not w.startswith("--xla_backend_extra_options="))
+    env = {"XLA_FLAGS": flags, _compile.LOOP_KERNEL_OPT_OUT: None, _compile.OPT_OUT: None, **extra_env}
+    out = run_python(LOOP_KERNEL_CHILD, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout.strip().splitlines()[-1]), env["XLA_FLAGS"]
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def test_use_loop_kernels_takes_effect_before_jax_starts_and_computes_the_same():
-    on, _ = _child({})
-    off, _ = _child({_compile.LOOP_KERNEL_OPT_OUT: "0"})
+    on = _child({})
+    off = _child({_compile.LOOP_KERNEL_OPT_OUT: "0"})
     assert on["before"] and on["after"] and on["kernel"]
     assert not off["before"] and not off["after"] and not off["kernel"]
     # the same runs to round-off (a test of the code, not of XLA: each program compiles two ways)
@@ -251,6 +235,6 @@ def test_use_loop_kernels_takes_effect_before_jax_starts_and_computes_the_same()
 
 def test_use_loop_kernels_leaves_a_users_backend_options_alone():
     mine = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
-    got, _ = _child({"XLA_FLAGS": mine})
+    got = _child({"XLA_FLAGS": mine})
     assert got["xla_flags"] == mine  # not appended to
     assert not got["before"] and not got["kernel"]

@@ -1,4 +1,5 @@
-"""vmap over parameter sets, no recompilation, and gradients against finite differences."""
+"""vmap over parameter sets, no recompilation, gradients against finite differences, and
+finite gradients through runs that diverge."""
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ from cfc_jax._rollout import _run
 
 
 def _cost(r):
-    # time mean of a weighted force and position error (issue 4's tracking cost)
+    # time mean of a weighted force and position error (the weights of cfc_jax.tracking_cost(1, 1e6))
     return jnp.mean(r.F_err**2 + 1e6 * r.xi**2)
 
 
@@ -162,3 +163,29 @@ def test_smoothing_branches_agree_whether_eps_is_concrete_traced_or_batched(eps)
     if eps > 0:  # the smooth pair: F' = k_e chi
         F_prime = jax.vmap(jax.grad(lambda x: contact(p, x)[0]))(d)
         np.testing.assert_allclose(np.asarray(F_prime), float(p.k_e) * np.asarray(contact(p, d)[1]), rtol=1e-12)
+
+
+def test_gradient_through_a_diverged_run_is_finite_for_signals_that_read_the_gains():
+    # k_c = 10 with k_k = 1e6: the off-contact mode -k_k / k_c = -1e5 1/s diverges at
+    # dt = 1e-3 s. U_F = U_n - k_k xi - k_c xi' reads the gains directly, so NaN states must
+    # not give 0 * NaN in d/dk_k and d/dk_c.
+    p = cfc_jax.case_study_params(h=-0.05, x_defect=0.235, t_c1=0.0, k_k=1e6, k_c=10.0)
+
+    def cost(theta):
+        r = cfc_jax.simulate(p.replace(k_k=theta[0], k_c=theta[1]), t_final=0.5, dt=1e-3, check_stability=False)
+        u = jnp.where(jnp.isnan(r.U_F), 0.0, r.U_F)
+        xd = jnp.where(jnp.isnan(r.xi_dot), 0.0, r.xi_dot)
+        return jnp.mean(u**2) + jnp.mean(xd**2)
+
+    r = cfc_jax.simulate(p, t_final=0.5, dt=1e-3, check_stability=False)
+    assert bool(r.diverged) and np.isnan(np.asarray(r.U_F)[-1])
+    # a batch with a diverging member (k_c = 10) and a healthy one (k_c = 1e4): every
+    # gradient finite, and the healthy one's what it is alone
+    thetas = jnp.array([[1e6, 10.0], [1e6, 1e4]])
+    g = jax.jit(jax.vmap(jax.grad(cost)))(thetas)
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert not bool(cfc_jax.simulate(p.replace(k_c=1e4), t_final=0.5, dt=1e-3).diverged)
+    # (to round-off: this gradient is defined to ~1e-9 here, where forward and reverse mode,
+    # or the batched and the single program, differ by 1e-9 to 5e-9; a diverged neighbour
+    # leaking into it would give NaN or an error of order one)
+    np.testing.assert_allclose(g[1], jax.jit(jax.grad(cost))(thetas[1]), rtol=1e-8)

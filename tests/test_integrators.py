@@ -1,4 +1,5 @@
-"""Convergence order of the fixed-step integrators, from a log-log slope."""
+"""The fixed-step integrators: convergence order from a log-log slope, rk4's paired stage scan,
+and its written-out adjoint (rk4_adjoint) against JAX's derivative."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,5 @@
-"""Gain optimization: known optima, grid search, robust scenarios (divergence: test_hardening.py)."""
+"""Gain optimization and the Pareto front: known optima, grid search, robust scenarios,
+scenarios that diverge, checkpoints and resuming, validation, forward and reverse mode."""
 
 import jax
 import jax.extend
@@ -165,9 +166,117 @@ def test_robust_scenarios_mean_and_worst_case():
     assert worst.gains["k_k"] == pytest.approx(mean.gains["k_k"], rel=0.05)
 
 
+# ---------------------------------------------------------------- scenarios that diverge, unstable steps
 # A scenario that diverges or is beyond its stability bound at the start is set aside, not
-# averaged in: tests/test_hardening.py (test_optimize_gains_with_a_diverging_scenario_...,
-# test_optimization_whose_every_scenario_diverges_at_the_start_is_refused).
+# averaged in; an optimization left with none is refused; one stops before its gains put the
+# step beyond the stability bound.
+
+
+@pytest.mark.slow
+def test_optimize_gains_with_a_diverging_scenario_and_a_control_effort_cost():
+    # L-BFGS, w_u > 0, one scenario beyond the stability bound, on the reduced model:
+    # k_FP = 1e4 puts the in-contact mode at -3.2e4 1/s, beyond dt = 1e-3 s. The gains must
+    # stay finite (the diverged scenario's NaN must not reach k_k).
+    with pytest.warns(RuntimeWarning, match="set aside"):
+        res = cfc_jax.optimize_gains(cfc_jax.paper_params(k_k=5000.0, k_c=300.0, profile="uniform", h=-0.003),
+                                     cfc_jax.tracking_cost(1, 1e6, w_u=1e-3), scenarios=dict(k_FP=[1.0, 1e4]),
+                                     t_final=0.5, dt=1e-3, steps=3, progress=False)
+    assert all(np.isfinite(v) and v > 0 for v in res.gains.values())
+    assert np.isfinite(res.loss) and np.isfinite(res.grad_norm)
+    # the stiff scenario does not diverge: it bounces on and off the surface, bounded,
+    # with a cost that means nothing; it is set aside, not averaged in
+    assert res.info["excluded_at_start"] == [False, True]
+    assert res.loss == pytest.approx(res.scenario_losses[0]) and res.loss < res.loss_history[0]
+
+
+def test_optimization_whose_every_scenario_diverges_at_the_start_is_refused():
+    # k_k = 1e6 with k_c = 1: the in-contact loop is physically unstable (no step size
+    # helps, so the step-size check passes) and the run diverges at t = 13 ms. Refused, not
+    # reported as a success with loss 0 and |grad| 0 (no scenario left to average).
+    p = cfc_jax.paper_params(profile="uniform", h=0.0, k_k=1e6, k_c=1.0)
+    with pytest.raises(ValueError, match="every scenario diverges"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), model="full", t_final=0.05, dt=1e-4, steps=1,
+                               progress=False)
+
+
+def test_optimize_gains_stops_before_gains_that_make_the_step_unstable():
+    # k_k* = (w_xi / w_F) k_FP / k_e = 1e6 N/m, where the in-contact mode
+    # -(k_FP k_e + k_k) / (k_FV k_e + k_c) is beyond RK4's bound at dt = 1e-3 s
+    p = cfc_jax.case_study_params(profile="uniform", k_k=500.0)
+    with pytest.warns(RuntimeWarning, match="stability bound"):
+        res = cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e9, t_start=0.3), gains=("k_k",), t_final=0.5,
+                                     dt=1e-3, steps=12, progress=False, optimizer=cfc_jax.adam_optimizer(12, 2.0))
+    assert res.info["stopped"] and "stability bound" in res.info["stopped"]
+    assert res.info["steps_done"] < 12
+    assert cfc_jax.max_stable_dt(res.params, "reduced")[0] >= 1e-3
+
+
+# ---------------------------------------------------------------- arguments refused before any work
+
+OPT = dict(gains=("k_k",), t_final=0.5, dt=1e-3, steps=1, progress=False)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(scenarios=dict(k_e=[1000.0, -5.0])), r"k_e \[N/m\] must be > 0"),
+        (dict(bounds=dict(k_k=(10.0, 1.0))), "0 < lo <= hi"),
+        (dict(bounds=dict(k_k=(0.0, 1.0))), "0 < lo <= hi"),
+        (dict(steps=-1), "steps must be a whole number >= 0"),
+        (dict(model="Reduced"), r"model must be one of .*Did you mean 'reduced'"),
+        (dict(cost=lambda r: r.xi), "cost must return a scalar"),
+        (dict(cost=cfc_jax.tracking_cost(t_start=2.0)), "holds no saved sample"),
+        (dict(scenarios=dict(k_k=[1.0])), "scenarios"),
+    ],
+)
+def test_optimize_gains_validates_like_the_cli(kw, match):
+    args = dict(OPT, **kw)
+    cost = args.pop("cost", cfc_jax.tracking_cost(1.0, 1e6))
+    if "scenarios" in kw and "k_k" in kw["scenarios"]:
+        match = "k_k"  # a gain cannot also be a scenario field: it names the field
+    with pytest.raises(ValueError, match=match):
+        cfc_jax.optimize_gains(cfc_jax.case_study_params(), cost, **args)
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def test_optimization_resumed_from_its_checkpoint_equals_an_uninterrupted_one(tmp_path):
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.004, k_k=800.0, k_c=60.0)
+    kw = dict(gains=("k_k", "k_c"), t_final=0.6, dt=1e-3, progress=False)
+    cost = cfc_jax.tracking_cost(1.0, 1e6, t_start=0.2)
+    whole = cfc_jax.optimize_gains(p, cost, steps=5, **kw)
+    ck = str(tmp_path / "ck.npz")
+    first = cfc_jax.optimize_gains(p, cost, steps=2, checkpoint=ck, **kw)  # "killed" after 2 steps
+    assert first.info["steps_done"] == 2
+    resumed = cfc_jax.optimize_gains(p, cost, steps=5, checkpoint=ck, **kw)
+    assert resumed.info["resumed_from_step"] == 2
+    assert resumed.gains == whole.gains  # bit for bit: the L-BFGS memory came back too
+    np.testing.assert_array_equal(resumed.loss_history, whole.loss_history)
+    # a checkpoint of another optimization is refused, naming the file
+    with pytest.raises(ValueError, match="ck.npz cannot be resumed: it belongs to another"):
+        cfc_jax.optimize_gains(p.replace(h=-0.005), cost, steps=5, checkpoint=ck, **kw)
+    (tmp_path / "bad.npz").write_bytes(b"")
+    with pytest.raises(ValueError, match="bad.npz cannot be resumed: it cannot be read"):
+        cfc_jax.optimize_gains(p, cost, steps=5, checkpoint=str(tmp_path / "bad.npz"), **kw)
+
+
+@pytest.mark.slow
+def test_checkpoint_of_other_bounds_or_cost_code_is_refused(tmp_path):
+    p = cfc_jax.case_study_params(profile="uniform", h=-0.004)
+    kw = dict(gains=("k_k",), t_final=0.5, dt=1e-3, progress=False, checkpoint=str(tmp_path / "ck.npz"))
+    cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=1, **kw)
+    # the same weights written as floats resume; other bounds or another cost do not
+    assert cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1.0, 1e6), steps=1, **kw).info["resumed_from_step"] == 1
+    with pytest.raises(ValueError, match="belongs to another optimization"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=2, bounds={"k_k": (1.0, 2000.0)}, **kw)
+    with pytest.raises(ValueError, match="belongs to another optimization"):
+        cfc_jax.optimize_gains(p, lambda r: jnp.mean(r.xi**2), steps=2, **kw)
+    with pytest.raises(ValueError, match="is a folder"):
+        cfc_jax.optimize_gains(p, cfc_jax.tracking_cost(1, 1e6), steps=1, **dict(kw, checkpoint=str(tmp_path)))
+
+
+# ---------------------------------------------------------------- forward and reverse mode
 
 
 def test_forward_mode_gradient_equals_reverse():
@@ -245,3 +354,24 @@ def test_pareto_front_of_the_full_model_runs_in_forward_mode():
     front = cfc_jax.pareto_front(p, [1e5, 1e7], gains=("k_k",), model="full", t_final=2e-3, dt=1e-4,
                                  save_every=5, steps=1)
     assert np.all(np.isfinite(front.F_err)) and np.all(np.isfinite(front.gains["k_k"]))
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [(dict(t_start=5.0, t_final=0.5), "holds no"), (dict(ratios=[-1.0, 1e6]), "positive"), (dict(ratios=[]), "non-empty")],
+)
+def test_pareto_front_refuses_impossible_requests(kw, match):
+    args = dict(ratios=[1e6, 1e7], t_final=0.5, dt=1e-3, steps=1)
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        cfc_jax.pareto_front(cfc_jax.case_study_params(), args.pop("ratios"), **args)
+
+
+def test_pareto_front_checks_its_parameters_as_simulate_does():
+    # its programs take the parameters as arguments (traced there): the checks that need
+    # their values run before, as simulate's would (noise refused, the reduced model's limits warned of)
+    p = cfc_jax.case_study_params()
+    with pytest.raises(ValueError, match="noise is drawn per sensor sample"):
+        cfc_jax.pareto_front(p.replace(sigma_F=1.0), [1e6], t_final=0.05, dt=1e-3, steps=0)
+    with pytest.warns(cfc_jax.CfcWarning, match="underestimated stiffness"):
+        cfc_jax.pareto_front(p.replace(k_e_error=-0.1), [1e6], t_final=0.05, dt=1e-3, steps=0)

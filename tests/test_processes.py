@@ -4,13 +4,12 @@ equal bit for bit to the one-process sweep, resumable after a process is killed.
 import json
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+from helpers import CLI, finish, free_port, launch, read_log, run_all, wait_while_running
 
 import cfc_jax
 from cfc_jax._metrics import METRIC_UNITS
@@ -37,38 +36,6 @@ np.savez(f"{out}/result_{pid}.npz", processes=res.info["processes"], computed=re
 """
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _launch(cmds, cwd):
-    """Start every command; process i's stdout goes to out_i.txt, its stderr to log_i.txt."""
-    logs = [(open(os.path.join(cwd, f"out_{i}.txt"), "w"), open(os.path.join(cwd, f"log_{i}.txt"), "w"))
-            for i in range(len(cmds))]
-    procs = [subprocess.Popen(c, cwd=cwd, stdout=o, stderr=e) for c, (o, e) in zip(cmds, logs)]
-    return procs, [f for pair in logs for f in pair]
-
-
-def _finish(procs, logs, timeout=240):
-    rcs = []
-    for p in procs:
-        try:
-            rcs.append(p.wait(timeout=timeout))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            rcs.append(p.wait())
-    for f in logs:
-        f.close()
-    return rcs
-
-
-def _log(cwd, i, name="log"):
-    with open(os.path.join(cwd, f"{name}_{i}.txt")) as f:
-        return f.read()
-
-
 def _same_bits(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
@@ -84,11 +51,9 @@ def one_process():
 def test_three_processes_equal_one_process_on_every_process(tmp_path, one_process):
     script = tmp_path / "worker.py"
     script.write_text(f"GRID = {GRID!r}\nT_FINAL = {T_FINAL!r}\n" + WORKER)
-    port = _port()
-    procs, logs = _launch([[sys.executable, str(script), str(i), "3", str(port), str(tmp_path)] for i in range(3)],
-                          tmp_path)
-    rcs = _finish(procs, logs)
-    assert rcs == [0, 0, 0], [_log(tmp_path, i)[-2000:] for i in range(3)]
+    port = free_port()
+    rcs = run_all([[sys.executable, str(script), str(i), "3", str(port), str(tmp_path)] for i in range(3)], tmp_path)
+    assert rcs == [0, 0, 0], [read_log(tmp_path, i)[-2000:] for i in range(3)]
     for i in range(3):  # every process returns the whole result
         got = np.load(tmp_path / f"result_{i}.npz")
         assert int(got["processes"]) == 3 and int(got["computed"]) == 40
@@ -101,9 +66,13 @@ def test_three_processes_equal_one_process_on_every_process(tmp_path, one_proces
     assert _same_bits(again.xi_ss, one_process.xi_ss)
 
 
+def _cli_args(out, *extra):
+    return ["sweep", *CLI_GRID, "--set", "t_final=4", "--set", "dt=1e-4", "--chunk-size", "16", "--quiet", "--out", out,
+            *extra]
+
+
 def _cli(out, *extra):
-    return [sys.executable, "-m", "cfc_jax", "sweep", *CLI_GRID, "--set", "t_final=4", "--set", "dt=1e-4", "--chunk-size", "16",
-            "--quiet", "--out", out, *extra]
+    return [*CLI, *_cli_args(out, *extra)]
 
 
 def _chunks(path):
@@ -117,41 +86,38 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
     and the result equals a one-process, one-device CLI sweep (run in this process) bit for bit."""
     out = str(tmp_path / "two")
     chunks = os.path.join(out, "sweep", "chunks")
-    port = _port()
-    procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                                "--process-id", str(i)) for i in range(2)], tmp_path)
-    deadline = time.time() + 180
-    while time.time() < deadline and not _chunks(chunks) and procs[1].poll() is None:
-        time.sleep(0.005)
+    port = free_port()
+    procs, logs = launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                               "--process-id", str(i)) for i in range(2)], tmp_path)
+    wait_while_running(procs[1], lambda: bool(_chunks(chunks)), timeout=180, poll=0.005)
     procs[1].send_signal(signal.SIGKILL)
-    rcs = _finish(procs, logs, timeout=120)
+    rcs = finish(procs, logs, timeout=120)
     kept = _chunks(chunks)
-    assert 0 < len(kept) < 4, (kept, _log(tmp_path, 0)[-2000:])  # killed mid-sweep
-    assert rcs[0] == 1, _log(tmp_path, 0)[-2000:]
-    assert "a process of this multi-process sweep stopped" in _log(tmp_path, 0)
+    assert 0 < len(kept) < 4, (kept, read_log(tmp_path, 0)[-2000:])  # killed mid-sweep
+    assert rcs[0] == 1, read_log(tmp_path, 0)[-2000:]
+    assert "a process of this multi-process sweep stopped" in read_log(tmp_path, 0)
     assert not os.path.exists(os.path.join(out, "summary.json"))
 
     def two(*extra):
-        port = _port()
-        procs, logs = _launch([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                                    "--process-id", str(i), *extra) for i in range(2)], tmp_path)
-        return _finish(procs, logs)
+        port = free_port()
+        return run_all([_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                             "--process-id", str(i), *extra) for i in range(2)], tmp_path)
 
-    assert two("--json") == [0, 0], _log(tmp_path, 0)[-2000:]
-    lead, other = (json.loads(_log(tmp_path, i, "out")) for i in range(2))  # stdout is the JSON alone
+    assert two("--json") == [0, 0], read_log(tmp_path, 0)[-2000:]
+    lead, other = (json.loads(read_log(tmp_path, i, "out")) for i in range(2))  # stdout is the JSON alone
     assert lead["computed"] == other["computed"] == 64 - 16 * len(kept)
     assert other["process"] == 1 and other["results_written_by"] == 0
     # a refusal on process 0 alone (the results are finished) stops both, at once, with exit 2
     t0 = time.time()
     assert two() == [2, 2]
     assert time.time() - t0 < 60
-    assert "already holds these results" in _log(tmp_path, 0)
-    assert "process 0 of this multi-process sweep stopped" in _log(tmp_path, 1)
+    assert "already holds these results" in read_log(tmp_path, 0)
+    assert "process 0 of this multi-process sweep stopped" in read_log(tmp_path, 1)
 
     single = str(tmp_path / "one")
     from cfc_jax.cli import main
 
-    assert main(_cli(single)[3:]) == 0, capsys.readouterr().err[-2000:]
+    assert main(_cli_args(single)) == 0, capsys.readouterr().err[-2000:]
     a = np.load(os.path.join(out, "sweep", "result.npz"))
     b = np.load(os.path.join(single, "sweep", "result.npz"))
     for k in a.files:
@@ -167,14 +133,13 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
 def test_processes_that_disagree_are_refused(tmp_path, extra, said):
     """Process 1 given another grid, or a value that only it refuses while planning: both
     processes stop with exit 2 and one line, before any chunk (not process 0 left waiting)."""
-    port = _port()
+    port = free_port()
     out = str(tmp_path / "o")
     cmds = [_cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0"),
             _cli(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1", *extra)]
-    procs, logs = _launch(cmds, tmp_path)
-    assert _finish(procs, logs) == [2, 2], [_log(tmp_path, i)[-1500:] for i in range(2)]
+    assert run_all(cmds, tmp_path) == [2, 2], [read_log(tmp_path, i)[-1500:] for i in range(2)]
     for i in range(2):
-        assert said[i] in _log(tmp_path, i)
+        assert said[i] in read_log(tmp_path, i)
     assert not _chunks(os.path.join(out, "sweep", "chunks"))
 
 

@@ -40,7 +40,7 @@ def test_loaded_work_does_not_count_in_the_rate(capsys):
     bar.update(1_000_000, skipped=True)
     # at least 20 ms for the 10 computed ones: their rate is then at most 500/s, while counting
     # the loaded 10^6 would show more than 1e5/s unless the update took over 10 s (without the
-    # pause a fast machine updated in 98 us: 10 / 98 us = 1e5/s, and the test failed)
+    # pause a fast machine can update in 98 us: 10 / 98 us = 1e5/s even for the computed ones)
     time.sleep(0.02)
     bar.update(1_000_010)
     shown = str(bar._bar)  # what the terminal shows: "... [elapsed<left, RATE combinations/s]"

@@ -1,14 +1,12 @@
 """Property-based tests over random valid parameter sets and surface profiles (hypothesis)."""
 
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import USERS_XLA
+from helpers import USERS_XLA, run_python
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -72,7 +70,7 @@ def test_deterministic_bit_for_bit_across_processes(tmp_path):
     # what resuming relies on: another process (another compilation of the same program,
     # other thread timings) gives the same bits, contact lost and regained included
     path = tmp_path / "other.npz"
-    proc = subprocess.run([sys.executable, "-c", DETERMINISM, str(path)], capture_output=True, text=True, timeout=300)
+    proc = run_python(DETERMINISM, path, timeout=300)
     assert proc.returncode == 0, proc.stderr
     p = cfc_jax.case_study_params(t_c1=0.0, t_c2=5.0, profile="cavity", h=-0.03, L_defect=0.02, x_defect=0.235)
     r = cfc_jax.simulate(p, t_final=0.8, dt=5e-4, save_every=4, check_stability=False)
@@ -119,7 +117,7 @@ for n in (10_000, 1_000_000):
 def test_long_run_is_finite_with_flat_memory():
     # 10^6 steps of the reduced model after 10^4, in one process: same saved size, and the
     # peak memory (ru_maxrss, kB) grows by less than 50 MB for 100x the steps
-    proc = subprocess.run([sys.executable, "-c", LONG], capture_output=True, text=True, timeout=600)
+    proc = run_python(LONG, timeout=600)
     assert proc.returncode == 0, proc.stderr
     rss = [int(v) for v in proc.stdout.split()[-2:]]
     assert rss[1] < rss[0] + 50 * 1024  # kB: less than 50 MB more for 100x the steps
@@ -128,7 +126,7 @@ def test_long_run_is_finite_with_flat_memory():
 @pytest.mark.slow
 def test_float32_agrees_with_float64():
     # the README's claim: float32 holds the steady forces to ~1e-4 and xi to ~0.3 % (full model).
-    # jax.enable_x64(False) runs the float32 library in this process as a float32 session
+    # jax.enable_x64(False) runs the float32 library in this process as a process without x64
     # runs it (parameters built inside the context are float32 throughout).
     for m in ("reduced", "full"):
         with jax.enable_x64(False):

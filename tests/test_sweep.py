@@ -1,13 +1,9 @@
-"""sweep: simulated design surfaces against the closed form, chunking, resuming."""
-
-import json
-import subprocess
-import sys
-import textwrap
+"""sweep and its metrics: simulated design surfaces against the closed form, settling,
+chunks and devices that change nothing, compile options (its store: test_store.py)."""
 
 import numpy as np
 import pytest
-from helpers import USERS_XLA, kill_after_chunks
+from helpers import USERS_XLA, sweep_on_two_devices
 
 import cfc_jax
 
@@ -62,6 +58,14 @@ def test_single_run_agrees_with_sweep_entry(small):
     assert float(res.F_err_rms[i]) == pytest.approx(float(np.sqrt(np.mean(np.asarray(r.F_err)[d][1:] ** 2))), rel=1e-2)
 
 
+def test_settled_needs_samples_in_its_window():
+    p = cfc_jax.paper_params(k_k=10.0)
+    coarse = cfc_jax.simulate(p, t_final=0.5, save_every=250)  # 3 samples: 1 in the last 10 %
+    s = cfc_jax.settled(coarse, p)
+    assert s["settled"] is False and "saved sample" in s["reason"]
+    assert cfc_jax.settled(cfc_jax.simulate(p, t_final=0.5), p)["settled"] is False  # still moving
+
+
 @pytest.mark.parametrize("compiler", ["tests", "users", "one step per iteration"])
 def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
     # "users": the sweep's programs compiled as in a user's process (vectorized, FMAs), not
@@ -86,36 +90,6 @@ def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
         np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
 
 
-def test_store_refuses_a_different_sweep(tmp_path):
-    p = cfc_jax.case_study_params()
-    grid = dict(k_k=np.array([0.0, 500.0]), k_e=np.array([1000.0, 3000.0]))
-    cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
-    again = cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
-    assert again.info["computed"] == 0  # everything came from the store
-    with pytest.raises(ValueError, match=r"differs in grid \(k_k\)"):
-        cfc_jax.sweep(p, dict(grid, k_k=np.array([0.0, 600.0])), t_final=0.5, dt=1e-3, out=str(tmp_path))
-    with pytest.raises(ValueError, match=r"fixed \(k_c\)"):
-        cfc_jax.sweep(p.replace(k_c=60.0), grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
-    loaded = cfc_jax.SweepResult.load(str(tmp_path / "result.npz"))
-    np.testing.assert_array_equal(loaded.xi_ss, again.xi_ss)
-    assert loaded.units["k_k"] == "N/m" and loaded.units["xi_ss"] == "m"
-
-
-def test_store_written_with_loop_kernels_is_not_resumed_without(tmp_path, monkeypatch):
-    from cfc_jax import _compile, _sweep
-
-    p = cfc_jax.case_study_params()
-    grid = dict(k_k=np.array([0.0, 500.0]), k_e=np.array([1000.0, 3000.0]))
-    on = _compile.loop_kernels()
-    cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
-    manifest = json.loads((tmp_path / "manifest.json").read_text())
-    assert manifest["identity"]["xla_loop_kernels"] is on
-    monkeypatch.setattr(_compile, "loop_kernels", lambda: not on)  # a process with the other setting
-    monkeypatch.setattr(_sweep, "_COMPILED", {})
-    with pytest.raises(ValueError, match=r"xla_loop_kernels .*compile as it was: loop kernels " + ("on" if on else "off")):
-        cfc_jax.sweep(p, grid, t_final=0.5, dt=1e-3, out=str(tmp_path))
-
-
 def test_bad_grid():
     p = cfc_jax.case_study_params()
     with pytest.raises(ValueError, match="'k_k'"):
@@ -126,57 +100,11 @@ def test_bad_grid():
         cfc_jax.sweep(p, dict(k_c=[10.0, -1.0]))
 
 
-SCRIPT = textwrap.dedent(
-    """
-    import sys, jax
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np, cfc_jax
-    p = cfc_jax.case_study_params()
-    grid = dict(k_k=np.linspace(0.0, 5000.0, 16), k_e=np.linspace(500.0, 4000.0, 16))
-    cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16, out=sys.argv[1])
-    """
-)
-
-
-def test_killed_sweep_resumes_to_identical_result(tmp_path):
-    import jax
-
-    out = tmp_path / "store"
-    n_done = kill_after_chunks([sys.executable, "-c", SCRIPT, str(out)], out / "chunks")
-    assert 2 <= n_done < 16, "the sweep was not interrupted mid-way"
-    assert not (out / "result.npz").exists()
-    p = cfc_jax.case_study_params()
-    grid = dict(k_k=np.linspace(0.0, 5000.0, 16), k_e=np.linspace(500.0, 4000.0, 16))
-    assert jax.config.jax_enable_x64
-    resumed = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16, out=str(out))
-    assert resumed.info["computed"] == 16 * (16 - n_done)
-    fresh = cfc_jax.sweep(p, grid, t_final=3.0, dt=2e-4, chunk_size=16)
-    for k in fresh.metrics:
-        np.testing.assert_array_equal(resumed.metrics[k], fresh.metrics[k])
-
-
-TWO_DEVICES = textwrap.dedent(
-    """
-    import sys, jax, cfc_jax
-    cfc_jax.use_host_devices(2)
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np
-    assert len(jax.local_devices()) == 2
-    p = cfc_jax.case_study_params()
-    grid = dict(k_k=np.linspace(0.0, 5000.0, 9), k_e=np.array([500.0, 1000.0, 3000.0]), h=np.array([-0.005, -0.05]))
-    res = cfc_jax.sweep(p, grid, t_final=1.0, dt=1e-3, chunk_size=32)
-    assert len(res.info["devices"]) == 2
-    np.savez(sys.argv[1], **res.metrics)
-    """
-)
-
-
 def test_two_host_devices_give_the_same_result(tmp_path):
     path = tmp_path / "two.npz"
-    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(path)], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    p = cfc_jax.case_study_params()
     grid = dict(k_k=np.linspace(0.0, 5000.0, 9), k_e=np.array([500.0, 1000.0, 3000.0]), h=np.array([-0.005, -0.05]))
+    sweep_on_two_devices(grid, path, t_final=1.0, dt=1e-3, chunk_size=32)
+    p = cfc_jax.case_study_params()
     one = cfc_jax.sweep(p, grid, t_final=1.0, dt=1e-3, chunk_size=32)
     with np.load(path) as two:
         for k in one.metrics:
@@ -203,7 +131,7 @@ def test_grid_over_the_tangential_loop_equals_separate_sweeps():
                 np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15, err_msg=k)
 
 
-def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
+def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch, fresh_compiler_options):
     # the sweep's programs carry XLA options chosen by measurement; an XLA without one of
     # them must still run the sweep (at default speed), not fail it; other errors still raise
     import jax
@@ -215,22 +143,18 @@ def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch):
         return {"y": jnp.sin(c["x"]) * 2.0}
 
     cols = {"x": jnp.arange(4.0)}
-    _compile.accepted.cache_clear()
     monkeypatch.setattr(_compile, "LOOP_EMITTERS", {"xla_cpu_no_such_option_anywhere": True})
-    try:
-        chosen = cfc_jax.compiler_options("reduced", jnp.float64, "cpu")
-        assert "xla_cpu_no_such_option_anywhere" not in chosen
-        prog = _compile.jit(f, options=lambda: cfc_jax.compiler_options("reduced", jnp.float64, "cpu"))
-        np.testing.assert_array_equal(prog(cols)["y"], jax.jit(f)(cols)["y"])
-        with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
-            jax.jit(f).lower(cols).compile({"xla_cpu_no_such_option_anywhere": True})
-        with pytest.raises(jax.errors.JaxRuntimeError):
-            _compile.accepted((("xla_backend_optimization_level", "not a number"),))
-        bad_value = _compile.jit(f, options=lambda: {"xla_backend_optimization_level": "not a number"})
-        with pytest.raises(jax.errors.JaxRuntimeError):
-            bad_value(cols)
-    finally:
-        _compile.accepted.cache_clear()
+    chosen = cfc_jax.compiler_options("reduced", jnp.float64, "cpu")
+    assert "xla_cpu_no_such_option_anywhere" not in chosen
+    prog = _compile.jit(f, options=lambda: cfc_jax.compiler_options("reduced", jnp.float64, "cpu"))
+    np.testing.assert_array_equal(prog(cols)["y"], jax.jit(f)(cols)["y"])
+    with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
+        jax.jit(f).lower(cols).compile({"xla_cpu_no_such_option_anywhere": True})
+    with pytest.raises(jax.errors.JaxRuntimeError):
+        _compile.accepted((("xla_backend_optimization_level", "not a number"),))
+    bad_value = _compile.jit(f, options=lambda: {"xla_backend_optimization_level": "not a number"})
+    with pytest.raises(jax.errors.JaxRuntimeError):
+        bad_value(cols)
 
 
 def test_steps_folded_into_one_update_equal_step_by_step(monkeypatch):

@@ -1,4 +1,6 @@
-"""Bad input fails at construction with a message naming the field; divergence is flagged."""
+"""Bad input fails at construction with a message naming the field; impossible requests are
+refused before any work, in one line; the step is checked against the stability bound, the
+same way eagerly and under jit; divergence is flagged."""
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +40,12 @@ def test_batched_concrete_values_are_validated():
         cfc_jax.Params(k_c=np.array([10.0, 0.0, 5.0]))
 
 
+def test_batched_params_without_vmap_is_refused_with_a_clear_message():
+    p = cfc_jax.case_study_params(k_k=np.array([100.0, 200.0]))
+    with pytest.raises(ValueError, match=r"params.k_k has shape \(2,\).*jax.vmap"):
+        cfc_jax.simulate(p, t_final=0.1)
+
+
 def test_inertia_matrix_must_be_positive_definite():
     with pytest.raises(ValueError, match="a1 a3 > a2"):
         cfc_jax.Params(a2=0.05)
@@ -74,6 +82,27 @@ def test_simulate_refuses_unstable_step():
         with pytest.raises(ValueError, match="stability bound"):
             cfc_jax.simulate(q, "reduced", t_final=0.01)
         assert float(cfc_jax.simulate(q, "reduced", t_final=0.01, dt="auto").t[1]) < b
+
+
+def test_default_step_is_the_same_under_jit_and_eagerly():
+    # off-contact mode -k_k / k_c = -1e5 1/s: the default 1e-3 s is beyond the bound
+    p = cfc_jax.case_study_params(k_k=1e6, k_c=10.0)
+    with pytest.raises(ValueError, match="stability bound"):
+        cfc_jax.simulate(p, t_final=0.05)  # eager: the default step is refused, not changed
+    traced = jax.jit(lambda q: cfc_jax.simulate(q, t_final=0.05))(p)
+    assert float(traced.t[1]) == pytest.approx(cfc_jax.DEFAULT_DT["reduced"], rel=1e-12)
+    auto = cfc_jax.simulate(p, t_final=0.05, dt="auto")
+    assert float(auto.t[1]) < float(cfc_jax.max_stable_dt(p, "reduced")[0]) and not bool(auto.diverged)
+    with pytest.raises(ValueError, match="dt='auto'.*traced"):
+        jax.jit(lambda q: cfc_jax.simulate(q, t_final=0.05, dt="auto"))(p)
+    # same inputs, same numerics: eager, jit and vmap agree
+    q = cfc_jax.case_study_params()
+    eager = cfc_jax.simulate(q, t_final=0.5)
+    jitted = jax.jit(lambda v: cfc_jax.simulate(v, t_final=0.5))(q)
+    vmapped = jax.vmap(lambda k: cfc_jax.simulate(q.replace(k_k=k), t_final=0.5))(jnp.array([float(q.k_k)]))
+    np.testing.assert_array_equal(eager.t, jitted.t)
+    np.testing.assert_allclose(eager.xi, jitted.xi, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(eager.xi, vmapped.xi[0], rtol=1e-13, atol=1e-16)
 
 
 @pytest.mark.parametrize("model, integrator, sampled", [("reduced", "rk4", False), ("full", "rk4", False),
@@ -135,6 +164,33 @@ def test_bad_call_arguments():
         cfc_jax.simulate(p, t_final=float("nan"))
 
 
+@pytest.mark.parametrize(
+    "call,match",
+    [
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(), t_final=1e-5), "shorter than one step"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(), t_final=1.0, save_every=100000), "save_every=100000"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(), t_final=1.0, save_every=300), "does not divide"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(), t_final=1e5, dt=1e-4), "GiB of memory"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(c0=0.5), "full", t_final=0.1), "leaves the arm's workspace"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(c0=0.001), "full", t_final=0.1), "singular configuration"),
+        (lambda: cfc_jax.simulate(cfc_jax.paper_params(), model="Full"), r"Did you mean 'full'"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1.0]), dt=0.0), "dt must be a positive"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1.0]), t_final=0.0), "t_final must be a positive"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1.0]), n_save=0), "n_save must be"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1.0]), integrator="rk45"), "integrator must be"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_k=[1.0]), model="full", dt=0.01), "stability bound"),
+        (lambda: cfc_jax.sweep(cfc_jax.paper_params(), dict(k_c=[1e-6, 1.0])), "sample-steps"),
+        (lambda: cfc_jax.Params(k_k=np.array([])), "Params.k_k is an empty array"),
+        (lambda: cfc_jax.Params(k_k=np.ones(3), k_c=np.ones(4)), "do not broadcast"),
+        (lambda: cfc_jax.tracking_cost(w_xi=-1.0), "w_xi must be a finite number >= 0"),
+    ],
+)
+def test_impossible_requests_are_refused_with_one_line(call, match):
+    with pytest.raises(ValueError, match=match) as e:
+        call()
+    assert "\n" not in str(e.value)
+
+
 def test_diverging_sample_in_a_batch_is_flagged_and_isolated():
     # One force-filter cutoff far beyond what dt = 1e-4 can integrate: that sample diverges.
     p = cfc_jax.paper_params()
@@ -152,4 +208,4 @@ def test_diverging_sample_in_a_batch_is_flagged_and_isolated():
     for i in (0, 1, 3):  # neighbours unaffected
         single = cfc_jax.simulate(p.replace(w_f=w_f[i]), "full", t_final=0.3, dt=1e-4, save_every=10)
         np.testing.assert_allclose(batch.F_en[i], single.F_en, rtol=1e-12, atol=1e-12)
-    # gradients through such a batch: tests/test_hardening.py (reduced model, same mechanism)
+    # gradients through such a batch: tests/test_gradients.py (reduced model, same mechanism)

@@ -297,6 +297,23 @@ def test_reproduce_reports_a_failing_script_in_one_line(run, tmp_path, monkeypat
     assert "the figure could not be drawn" in lines[0]
 
 
+@pytest.mark.parametrize("fault", [ZeroDivisionError("a fault of the code"), ValueError("shapes (3,) and (4,)")])
+def test_an_internal_error_is_exit_1_with_its_traceback_not_bad_input(run, tmp_path, monkeypatch, fault):
+    # a fault inside a subcommand (even a ValueError, which the library's own checks are not)
+    # is not the user's input: exit 1, the traceback, and a line that says so
+    from cfc_jax.cli import _main
+
+    def broken(*args):
+        raise fault
+
+    monkeypatch.setitem(_main.COMMANDS, "simulate", broken)
+    proc = run("simulate", "--set", "t_final=0.01", "--out", str(tmp_path / "o"))
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" in proc.stderr and f"internal error ({type(fault).__name__}: {fault})" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("cfc-jax simulate: internal error")
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
 def test_force_never_touches_a_folder_cfc_jax_did_not_write(run, tmp_path):
     mine = tmp_path / "mine"
     (mine / "sweep").mkdir(parents=True)

@@ -161,3 +161,15 @@ def read_log(cwd, i, name="log"):
     """What process i of ``launch`` wrote to stderr (``name="log"``) or stdout (``"out"``)."""
     with open(os.path.join(cwd, f"{name}_{i}.txt")) as f:
         return f.read()
+
+
+def enable_x64(on: bool):
+    """``jax.enable_x64(on)``, the context manager (``jax.experimental.enable_x64`` before jax 0.7)."""
+    import jax
+
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(on)
+    from jax.experimental import disable_x64
+    from jax.experimental import enable_x64 as on_x64
+
+    return on_x64() if on else disable_x64()

@@ -280,13 +280,13 @@ def test_gain_design_under_noise_and_mismatch_beats_its_start_on_held_out_keys()
 @pytest.mark.parametrize("mismatch", [{}, dict(arm_error=0.2, payload=0.3, k_e_error=-0.1)])
 def test_continuous_acceleration_is_the_plant_under_the_torques(mismatch):
     # the continuous model's one-expression acceleration against eq (1) driven by control_law
-    from cfc_jax import _arm as man
+    from cfc_jax import _arm
     from cfc_jax import _closed_loop as cl
 
     p = cfc_jax.paper_params(eps_friction=1e-3, **mismatch)
     x = cl.FullState(*(jnp.array(v) for v in (1.0, -1.1, 0.05, -0.03, -9.0, 3.0)))
     dx, _ = cl.full(p, jnp.array(3.0), x)
-    tr = man.trig(x.q1, x.q2)
+    tr = _arm.trig(x.q1, x.q2)
     phys = cl.contact_at(p, tr, x.w1, x.w2)
     m = cl.Measurement(x.q1, x.q2, x.w1, x.w2, phys[5], x.F_f_dot, cl.force_filter_ddot(p, phys[5], x.F_f, x.F_f_dot))
     u = cl.control_law(p, jnp.array(3.0), m, tr)

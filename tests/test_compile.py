@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import run_python
+from helpers import enable_x64, run_python
 
 import cfc_jax
 from cfc_jax import _compile
@@ -39,10 +39,10 @@ def test_512_bit_vectors_exactly_where_the_cpu_has_avx512(monkeypatch, fresh_com
 def test_the_emitters_follow_the_dtype_the_program_computes_in(monkeypatch, fresh_compiler_options):
     # a Python float computes in float32 without x64 (the suite runs with x64: both cases)
     monkeypatch.setattr(_compile, "cpu_flags", lambda: AVX2)
-    with jax.enable_x64(False):
+    with enable_x64(False):
         assert cfc_jax.compiler_options("reduced", float) == {}
         assert cfc_jax.compiler_options("reduced", jnp.float64) == {}
-    with jax.enable_x64(True):
+    with enable_x64(True):
         assert cfc_jax.compiler_options("reduced", float) == {"xla_cpu_use_fusion_emitters": False}
 
 
@@ -94,6 +94,14 @@ class _RecordingJax:
         return call
 
 
+def _refuses_nested_options() -> bool:
+    try:
+        jax.jit(lambda x: jax.jit(lambda y: y, compiler_options={"xla_cpu_prefer_vector_width": 512})(x))(1.0)
+    except ValueError:
+        return True
+    return False
+
+
 def test_cfc_jax_jit_passes_the_options_where_jax_takes_them(monkeypatch):
     calls = []
     opts = {"xla_cpu_prefer_vector_width": 512}  # known to every XLA, whatever the CPU
@@ -114,7 +122,8 @@ def test_cfc_jax_jit_passes_the_options_where_jax_takes_them(monkeypatch):
     assert float(jax.grad(f)(1.5)) == pytest.approx(np.cos(1.5) * 1.5 + np.sin(1.5), rel=1e-14)
     assert jax.lax.scan(lambda c, x: (c + f(x), None), 0.0, jnp.ones(3))[0] == pytest.approx(3 * np.sin(1.0))
     assert jax.eval_shape(f, jnp.ones(4)).shape == (4,)
-    assert "tuned" not in calls[:3] and calls.count("plain") >= 3
+    if _refuses_nested_options():  # (jax >= 0.7; older JAX takes them there and ignores them)
+        assert "tuned" not in calls[:3] and calls.count("plain") >= 3
     with pytest.raises(TypeError):
         _compile.jit(lambda x: x, compiler_options={})
 
@@ -123,8 +132,12 @@ def test_cfc_jax_jit_computes_what_jax_jit_does(monkeypatch):
     # statics, global settings, placement, disable_jit and an error of the function itself
     # behave as with jax.jit
     monkeypatch.setattr(_compile, "compiler_options", lambda: {"xla_cpu_prefer_vector_width": 512})
-    f = _compile.jit(lambda x, n: x / n if isinstance(n, int) else x * 0 + 99.0, static_argnames="n")
-    assert float(f(2.0, n=1)) == 2.0 and float(f(2.0, n=1.0)) == 99.0  # equal statics, other types
+    def divide(x, n):
+        return x / n if isinstance(n, int) else x * 0 + 99.0
+
+    f = _compile.jit(divide, static_argnames="n")
+    plain = jax.jit(divide, static_argnames="n")  # equal statics of other types: as jax.jit keys them
+    assert [float(f(2.0, n=1)), float(f(2.0, n=1.0))] == [float(plain(2.0, n=1)), float(plain(2.0, n=1.0))]
     with pytest.raises(ValueError):
         f(2.0, n=[1])  # not hashable: jax.jit's own error
     g = _compile.jit(lambda k: jax.random.normal(k, (3,)))
@@ -156,7 +169,7 @@ def test_backend_started_is_read_through_public_jax():
 
 def test_loop_kernels_reads_the_bound_from_xla_flags_as_xla_does(monkeypatch):
     flag, key = _compile.LOOP_KERNEL_FLAG, _compile.LOOP_KERNEL_OPTION
-    monkeypatch.setattr(_compile, "_jaxlib_reads_the_bound", lambda: True)
+    monkeypatch.setattr(_compile, "jaxlib_reads_the_bound", lambda: True)
     for flags, want in [
         ("", False),
         (flag, True),
@@ -172,12 +185,12 @@ def test_loop_kernels_reads_the_bound_from_xla_flags_as_xla_does(monkeypatch):
         monkeypatch.setenv("XLA_FLAGS", flags)
         assert cfc_jax.loop_kernels() is want, flags
     monkeypatch.setenv("XLA_FLAGS", flag)
-    monkeypatch.setattr(_compile, "_jaxlib_reads_the_bound", lambda: False)  # a jaxlib that ignores it
+    monkeypatch.setattr(_compile, "jaxlib_reads_the_bound", lambda: False)  # a jaxlib that ignores it
     assert cfc_jax.loop_kernels() is False
 
 
 def test_use_loop_kernels_changes_nothing_once_jax_has_started_or_for_a_flags_file(monkeypatch):
-    monkeypatch.setattr(_compile, "_jaxlib_reads_the_bound", lambda: True)
+    monkeypatch.setattr(_compile, "jaxlib_reads_the_bound", lambda: True)
     monkeypatch.delenv(_compile.OPT_OUT, raising=False)
     monkeypatch.delenv(_compile.LOOP_KERNEL_OPT_OUT, raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
@@ -223,6 +236,7 @@ def _child(extra_env):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.skipif(not _compile.jaxlib_reads_the_bound(), reason="this jaxlib's XLA does not read the loop bound")
 def test_use_loop_kernels_takes_effect_before_jax_starts_and_computes_the_same():
     on = _child({})
     off = _child({_compile.LOOP_KERNEL_OPT_OUT: "0"})

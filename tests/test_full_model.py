@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 import cfc_jax
-from cfc_jax import _arm as man
-from cfc_jax import _closed_loop
+from cfc_jax import _arm, _closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -60,13 +59,13 @@ def _dense(p, q1, q2):
 
 def test_cartesian_inertia_and_jacobian(paper):
     q1, q2 = 0.9, -0.7
-    tr = man.trig(q1, q2)
+    tr = _arm.trig(q1, q2)
     M, J = _dense(paper, q1, q2)
     A = np.linalg.inv(J).T @ M @ np.linalg.inv(J)  # eq (10)
-    np.testing.assert_allclose(man.cartesian_inertia(paper, tr), [A[0, 0], A[0, 1], A[1, 1]], rtol=1e-12)
-    assert float(man.normal_effective_mass(paper, tr)) == pytest.approx(1 / (J @ np.linalg.inv(M) @ J.T)[1, 1])
+    np.testing.assert_allclose(_arm.cartesian_inertia(paper, tr), [A[0, 0], A[0, 1], A[1, 1]], rtol=1e-12)
+    assert float(_arm.normal_effective_mass(paper, tr)) == pytest.approx(1 / (J @ np.linalg.inv(M) @ J.T)[1, 1])
     # the Jacobian is the derivative of the kinematics (eq 4)
-    Jad = jax.jacfwd(lambda q: jnp.stack(man.forward_kinematics(paper, man.trig(q[0], q[1]))))(jnp.array([q1, q2]))
+    Jad = jax.jacfwd(lambda q: jnp.stack(_arm.forward_kinematics(paper, _arm.trig(q[0], q[1]))))(jnp.array([q1, q2]))
     np.testing.assert_allclose(Jad, J, rtol=1e-12)
 
 

@@ -319,8 +319,22 @@ def _scans(jaxpr):
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "scan":
             yield eqn
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+        for sub in _sub_jaxprs(eqn.params):
             yield from _scans(sub)
+
+
+def _sub_jaxprs(params):
+    # jax.extend.core.jaxprs_in_params (jax >= 0.7), or the same walk over the parameters
+    if hasattr(jax.extend.core, "jaxprs_in_params"):
+        return list(jax.extend.core.jaxprs_in_params(params))
+    found = []
+    for v in params.values():
+        for item in v if isinstance(v, (tuple, list)) else (v,):
+            if hasattr(item, "eqns"):
+                found.append(item)
+            elif hasattr(item, "jaxpr") and hasattr(item.jaxpr, "eqns"):
+                found.append(item.jaxpr)
+    return found
 
 
 @pytest.mark.slow

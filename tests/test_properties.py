@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import USERS_XLA, run_python
+from helpers import USERS_XLA, enable_x64, run_python
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -129,7 +129,7 @@ def test_float32_agrees_with_float64():
     # jax.enable_x64(False) runs the float32 library in this process as a process without x64
     # runs it (parameters built inside the context are float32 throughout).
     for m in ("reduced", "full"):
-        with jax.enable_x64(False):
+        with enable_x64(False):
             r32 = cfc_jax.simulate(cfc_jax.paper_params(), m, save_every=100)
             assert r32.xi.dtype == jnp.float32 and r32.t.dtype == jnp.float32
             xi32, F_err32, div32 = float(r32.xi[-1]), float(r32.F_err[-1]), bool(r32.diverged)

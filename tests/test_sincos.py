@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 import cfc_jax
-from cfc_jax import _arm as man
-from cfc_jax import _closed_loop, _integrators
+from cfc_jax import _arm, _closed_loop, _integrators
 
 _sincos = jax.jit(cfc_jax.sincos)
 
@@ -97,7 +96,7 @@ def test_derivatives_are_exact():
 
 def _trig_libm(q1, q2, t):
     s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
-    return man.Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
+    return _arm.Trig(s1, c1, s2, c2, s2 * c1 - c2 * s1, c2 * c1 + s2 * s1)
 
 
 @functools.partial(jax.jit, static_argnames=("n", "libm"))
@@ -135,7 +134,7 @@ def test_trig_terms_match_libm_in_both_dtypes():
     q = rng.uniform(-4, 4, (2, 1000))
     for dtype, tol in ((jnp.float64, 4e-16), (jnp.float32, 2.4e-7)):
         q1, q2 = jnp.asarray(q[0], dtype), jnp.asarray(q[1], dtype)
-        got = jax.jit(jax.vmap(man.trig_isolated, in_axes=(0, 0, None)))(q1, q2, jnp.asarray(0.0, dtype))
+        got = jax.jit(jax.vmap(_arm.trig_isolated, in_axes=(0, 0, None)))(q1, q2, jnp.asarray(0.0, dtype))
         ref = _trig_libm(q1, q2, 0.0)
         for u, v in zip(got, ref):
             assert u.dtype == dtype
@@ -148,9 +147,9 @@ def test_trig_of_the_full_model_has_exact_derivatives():
     # both dtypes, not as the derivative of the kernel polynomials (3.0e-7 off in f32, 8.9e-16 in f64).
     def values_and_derivatives(q1, q2, tok):
         def one(a, b):
-            tr = man.trig_isolated(a, b, tok)
-            d1 = jax.jacfwd(lambda u: man.trig_isolated(u, b, tok))(a)  # forward mode in q1
-            d2 = jax.grad(lambda v: man.trig_isolated(a, v, tok).s21)(b)  # reverse mode in q2
+            tr = _arm.trig_isolated(a, b, tok)
+            d1 = jax.jacfwd(lambda u: _arm.trig_isolated(u, b, tok))(a)  # forward mode in q1
+            d2 = jax.grad(lambda v: _arm.trig_isolated(a, v, tok).s21)(b)  # reverse mode in q2
             return tr, d1, d2
         return jax.vmap(one)(q1, q2)
 

@@ -56,11 +56,11 @@ def test_sweep_store_names_its_code_and_refuses_other_code_or_foreign_chunks(tmp
     p = cfc_jax.case_study_params()
     grid = dict(k_k=np.linspace(0.0, 500.0, 9), k_e=np.array([1000.0, 3000.0]))  # 18: two chunks of 16
     cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path))
-    man = json.loads((tmp_path / "manifest.json").read_text())
-    assert man["identity"]["code"]["source_sha256"] == cfc_jax.code_version()["source_sha256"]
-    assert man["identity"]["code"]["version"] == cfc_jax.__version__ and "commit" in man["provenance"]
-    man["identity"]["code"]["source_sha256"] = "0" * 64  # as written by other code
-    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["identity"]["code"]["source_sha256"] == cfc_jax.code_version()["source_sha256"]
+    assert manifest["identity"]["code"]["version"] == cfc_jax.__version__ and "commit" in manifest["provenance"]
+    manifest["identity"]["code"]["source_sha256"] = "0" * 64  # as written by other code
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match=r"differs in code \(source_sha256\)"):
         cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path))
     fresh = cfc_jax.sweep(p, grid, t_final=0.3, dt=1e-3, chunk_size=2, out=str(tmp_path), force=True)

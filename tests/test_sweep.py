@@ -6,6 +6,7 @@ import pytest
 from helpers import USERS_XLA, sweep_on_two_devices
 
 import cfc_jax
+from cfc_jax import _compile
 
 GRID = dict(
     k_k=np.array([0.0, 1000.0, 5000.0, 24000.0]),
@@ -157,6 +158,8 @@ def test_a_compile_option_this_xla_lacks_falls_back_to_the_default(monkeypatch, 
         bad_value(cols)
 
 
+@pytest.mark.skipif(not _compile.jaxlib_reads_the_bound(),
+                    reason="two steps per iteration run only where XLA compiles loops as kernels (jaxlib 0.7-0.11)")
 def test_steps_folded_into_one_update_equal_step_by_step(monkeypatch):
     # Where loops are kernels the reduced model's step loop takes two steps per iteration and
     # updates its accumulators once, from both; each step's contribution is then selected by

@@ -61,7 +61,7 @@ def backend_started() -> bool:
     return False
 
 
-def _jaxlib_reads_the_bound() -> bool:
+def jaxlib_reads_the_bound() -> bool:
     # the jaxlib releases whose XLA reads the bound from XLA_FLAGS' backend options: measured
     # on 0.10.2; pyhgf sets it for 0.7 to 0.11
     try:
@@ -95,7 +95,7 @@ def loop_kernels() -> bool:
     ``XLA_FLAGS`` has not changed since JAX's backend started."""
     value = _backend_options(os.environ.get("XLA_FLAGS", "")).get(LOOP_KERNEL_OPTION, "")
     # (XLA takes a plain integer only: no "_" separators, no exponent)
-    return _jaxlib_reads_the_bound() and re.fullmatch(r"[+-]?[0-9]+", value) is not None and int(
+    return jaxlib_reads_the_bound() and re.fullmatch(r"[+-]?[0-9]+", value) is not None and int(
         value) >= LOOP_KERNEL_BYTES
 
 
@@ -125,7 +125,7 @@ def use_loop_kernels() -> bool:
     file of flags, on a jaxlib outside the range it was measured for (0.7-0.11), with
     ``CFC_JAX_LOOP_KERNELS=0`` (this alone) or with ``CFC_JAX_XLA_DEFAULTS=1`` (every option
     of cfc_jax's). Subprocesses inherit both the flag and the opt-outs."""
-    if (os.environ.get(OPT_OUT) == "1" or os.environ.get(LOOP_KERNEL_OPT_OUT) == "0" or not _jaxlib_reads_the_bound()
+    if (os.environ.get(OPT_OUT) == "1" or os.environ.get(LOOP_KERNEL_OPT_OUT) == "0" or not jaxlib_reads_the_bound()
             or backend_started()):
         return loop_kernels()
     flags = os.environ.get("XLA_FLAGS", "")

@@ -52,7 +52,7 @@ def rk4_adjoint(f, parts, p, t, x, dt):
     ``post(p, t, y, pre(p, t, y)) == f(p, t, y)``: each stage's transpose then takes ``aux``
     from the stage's recomputation instead of evaluating it again. The transpose holds ``aux``
     constant, so ``post`` must carry the derivative through ``aux`` itself, as
-    ``cfc_jax._manipulator.trig_given`` does for the full model's trigonometry; a ``post`` that
+    ``cfc_jax._arm.trig_given`` does for the full model's trigonometry; a ``post`` that
     does not gives the right values and a wrong gradient.
 
     Reverse mode only: forward mode (``jax.jvp``, ``jax.jacfwd``, ``jax.hessian``) is refused

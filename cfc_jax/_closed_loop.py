@@ -13,7 +13,7 @@ covers case 1, 3 (in contact) and case 2 (off contact) with one formula.
 and friction (74) (``arm_acceleration``), under the controller of eqs (22)-(30)
 (``control_law``) computed from what a real controller measures: ``q``, ``q'`` and the
 normal force. The controller's copy of the arm and of ``k_e`` may be wrong (``Params``'
-``arm_error``, ``payload``, ``k_e_error``); ``cfc_jax._sampled`` runs the same law sampled. ``F_en'`` and ``F_en''`` come
+``arm_error``, ``payload``, ``k_e_error``); ``cfc_jax._board`` runs the same law sampled. ``F_en'`` and ``F_en''`` come
 from a second-order state-variable filter of the measured force,
 ``F_f'' = w_f^2 (F_en - F_f) - 2 zeta_f w_f F_f'``, whose states give
 ``F_en' ~ F_f'`` and ``F_en'' ~ F_f''`` (cutoff ``w_f``, no algebraic loop).
@@ -273,10 +273,10 @@ def full(p: Params, t, x: FullState, trig=arm.kinematics_isolated):
     ``lambda = [-mu |F_en| sign(c_tau'), -F_en]`` (eq 74, friction opposing motion).
     Without mismatch the model-based terms cancel and this is eq (31). The acceleration is
     written as one expression (``continuous_acceleration``), equal to the plant under the
-    torques; the sampled controller (``cfc_jax._sampled``) applies the torques themselves.
+    torques; the sampled controller (``cfc_jax._board``) applies the torques themselves.
 
     ``trig(q1, q2, t) -> Trig`` evaluates the trigonometry (default: ``cfc_jax.sincos``
-    behind conditionals, ``cfc_jax._manipulator.trig_isolated``); the tests pass one built on
+    behind conditionals, ``cfc_jax._arm.trig_isolated``); the tests pass one built on
     ``jnp.sin``/``jnp.cos`` to check that whole rollouts agree to round-off.
     """
     # named, so that a checkpoint around an evaluation can keep these six values for the

@@ -134,7 +134,7 @@ def _kernels_f32(r, r_lo):
 def reduced_kernels(x):
     """``(n, sin r, cos r)`` with ``x = n pi/2 + r``, ``|r| <= pi/4``: the part of ``sincos``
     before the quadrant is applied (``quadrant(n, s, c)`` finishes it). Split out so that a
-    caller can keep XLA's fusion from computing it once per consumer (``cfc_jax._manipulator``)."""
+    caller can keep XLA's fusion from computing it once per consumer (``cfc_jax._arm``)."""
     x = jnp.asarray(x)
     if x.dtype == jnp.float64:
         n, r, r_lo = _reduce_f64(x)

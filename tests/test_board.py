@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cfc_jax
-from cfc_jax import _board as _sampled
+from cfc_jax import _board
 
 # the tool pressed at rest on a flat surface 5 mm below the nominal one until t_c1
 REST = dict(profile="uniform", h=-0.005)
@@ -22,7 +22,7 @@ def test_estimator_is_the_filter_with_its_input_held():
     # Phi, Gamma against the filter ODE integrated finely over one period with the input held
     p = cfc_jax.paper_params(w_f=1500.0, zeta_f=0.7)
     T = 1e-3
-    Phi, Gam = (np.asarray(v) for v in _sampled.estimator_matrices(p, T))
+    Phi, Gam = (np.asarray(v) for v in _board.estimator_matrices(p, T))
     w, z = 1500.0, 0.7
 
     def f(y, u):

@@ -33,7 +33,7 @@ from ._optimize import OptimizePlan, OptimizeResult, adam_optimizer, default_opt
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
 from ._pareto import ParetoFront, pareto_front
 from ._planning import CHECKPOINTS, DEFAULT_DT, check_workspace, reverse_checkpoint
-from ._processes import ProcessLost, start_processes
+from ._processes import ProcessLost, ProcessStopped, start_processes
 from ._rollout import Rollout, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, max_stable_dts, modes
@@ -66,6 +66,7 @@ __all__ = [
     "ParetoFront",
     "PlanarTwoLink",
     "ProcessLost",
+    "ProcessStopped",
     "ReducedState",
     "Rollout",
     "SteadyState",

@@ -122,12 +122,21 @@ def agree(text: str, what: str) -> None:
 MESSAGE_BYTES = 1024
 
 
+class ProcessStopped(RuntimeError):
+    """Another process of a multi-process run stopped on an error that was not the user's input
+    (a full disk, a fault): this one stops with it (the command line's exit code 1)."""
+
+
+# the top bit of a shared message's length word: the error was the user's input (``InputError``)
+_INPUT_FLAG = 1 << 31
+
+
 def shared(fn, what: str, lead_only: bool = True):
     """Run ``fn()`` (on process 0 only, with ``lead_only``) and share the outcome: if it
     raised on any process, every process raises (the failing one its own exception, the
-    others a ``ValueError`` quoting it), so no process waits at a later gather for one that
-    has given up. Returns ``fn()``'s value where it ran, else ``None``. In a one-process run
-    it is ``fn()``."""
+    others an ``InputError`` quoting it where it was the user's input, else a
+    ``ProcessStopped``), so no process waits at a later gather for one that has given up.
+    Returns ``fn()``'s value where it ran, else ``None``. In a one-process run it is ``fn()``."""
     idx, n = rank()
     if n == 1:
         return fn()
@@ -140,13 +149,16 @@ def shared(fn, what: str, lead_only: bool = True):
     text = "" if err is None else f"{type(err).__name__}: {err}"
     raw = text.encode("utf-8")[: MESSAGE_BYTES - 4]
     buf = np.zeros(MESSAGE_BYTES // 4 + 1, dtype=np.uint32)
-    buf[0] = 0 if err is None else 1 + len(raw)
+    buf[0] = 0 if err is None else (1 + len(raw)) | (_INPUT_FLAG if isinstance(err, InputError) else 0)
     buf.view(np.uint8)[4:4 + len(raw)] = np.frombuffer(raw, dtype=np.uint8)
     all_ = _gather(buf)
     if err is not None:
         raise err
     for i in range(n):
-        if all_[i, 0]:
-            msg = all_[i].view(np.uint8)[4:4 + int(all_[i, 0]) - 1].tobytes().decode("utf-8", "replace")
-            raise InputError(f"process {i} of this multi-process {what} stopped: {msg}")
+        word = int(all_[i, 0])
+        if word:
+            length = word & (_INPUT_FLAG - 1)
+            msg = all_[i].view(np.uint8)[4:4 + length - 1].tobytes().decode("utf-8", "replace")
+            cls = InputError if word & _INPUT_FLAG else ProcessStopped
+            raise cls(f"process {i} of this multi-process {what} stopped: {msg}")
     return out

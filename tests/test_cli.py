@@ -89,6 +89,7 @@ def test_help_and_bad_argument():
         (["optimize", "--set", "optimize.w_xi=-1"], ["optimize.w_xi must be >= 0"]),
         (["optimize", "--set", "optimize.t_start=20"], ["holds no saved sample"]),
         (["simulate", "--config", "does_not_exist.toml"], ["does not exist"]),
+        (["simulate", "--set", "seed=9223372036854775808"], ["seed must be below 2**63"]),
     ],
 )
 def test_bad_input_is_refused_before_computing(run, tmp_path, args, needles):

@@ -12,7 +12,7 @@ import warnings
 from .._checks import InputError
 from .._compile import use_loop_kernels
 from .._io import CfcWarning, atomic_write, dumps
-from .._processes import ProcessLost, shared
+from .._processes import ProcessLost, ProcessStopped, shared
 from ._commands import (
     check_process_args,
     info_cmd,
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr, flush=True)
         sys.stdout.flush()
         os._exit(1)
-    except ScriptFailed as e:
+    except (ScriptFailed, ProcessStopped) as e:  # a figure script's failure, another process's fault
         print(f"cfc-jax {args.command}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -110,9 +110,11 @@ def test_no_function_longer_than_100_lines_of_code():
     assert not long, long
 
 
-HISTORY = re.compile(r"\b(sessions?|issue [0-9]+)\b|\bused to\b|before the (change|fix)|(?-i:BENCHMARKS\.md)|"
-                     r"\b(first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth) "
-                     r"(session|round)\b", re.IGNORECASE)
+# words of a work diary, spelled in pieces so that this file does not match itself
+_ROUND = "sess" + "ion"
+HISTORY = re.compile(r"\b(" + _ROUND + r"s?|iss" + r"ue [0-9]+)\b|\bus" + r"ed to\b|before the (change|fix)|"
+                     r"(?-i:BENCH" + r"MARKS\.md)|\b(first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|"
+                     r"eleventh|twelfth) (" + _ROUND + r"|round)\b", re.IGNORECASE)
 
 
 def test_the_product_tells_what_it_is_not_how_it_was_made():
@@ -125,8 +127,6 @@ def test_the_product_tells_what_it_is_not_how_it_was_made():
                 if not f.endswith((".py", ".md", ".toml", ".txt", "run")):
                     continue
                 path = os.path.join(folder, f)
-                if os.path.abspath(path) == os.path.abspath(__file__):  # (the pattern itself)
-                    continue
                 with open(path, encoding="utf-8", errors="replace") as fh:
                     for i, line in enumerate(fh, 1):
                         if HISTORY.search(line.replace('scope="session"', "")):

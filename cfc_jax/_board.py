@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import TWO_LINK as arm
-from ._checks import InputError, is_concrete, whole_number
+from ._checks import InputError, is_concrete, seconds, whole_number
 from ._closed_loop import (
     Control,
     Measurement,
@@ -69,6 +69,15 @@ class Board:
     control_period: float | None = None
     sensor_period: float | None = None
     delay: int = 0
+
+    def __post_init__(self):
+        # checked where it is made, as plain numbers: a Board compares (and a store's identity
+        # round-trips through JSON) the same whichever number types built it
+        for name in ("control_period", "sensor_period"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, seconds(f"Board.{name}", v, " or None"))
+        object.__setattr__(self, "delay", whole_number("Board.delay (in sensor periods)", self.delay, 0))
 
     @property
     def sampled(self) -> bool:
@@ -188,9 +197,12 @@ def plan(p: Params, model: str, dt: float, t_final: float, board: Board = CONTIN
     if not board.sampled:
         if delay:
             raise InputError("delay counts sensor periods: give sensor_period (e.g. sensor_period=1e-4) with it.")
-        if key is not None or _noisy_params(p):
-            raise InputError("noise is drawn per sensor sample: give sensor_period (e.g. 1e-4) and a key "
-                             "(jax.random.key(0)) for sigma_F, sigma_q > 0.")
+        if key is not None:
+            raise InputError("a noise key draws sensor noise on a board: give model='full' with "
+                             "board=Board(sensor_period=...) and sigma_F or sigma_q > 0, or leave the key(s) out.")
+        if _noisy_params(p):
+            raise InputError("sigma_F, sigma_q > 0 draw noise per sensor sample: give model='full', "
+                             "board=Board(sensor_period=...) (e.g. 1e-4) and a key (jax.random.key(0)).")
         return None
     if model != "full":
         raise InputError(f"sampled control, delay and noise run on model='full'; the {model} model is the "

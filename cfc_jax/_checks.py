@@ -7,6 +7,8 @@ what would be accepted; the command line exits 2 on it and 1 on anything else.
 from __future__ import annotations
 
 import difflib
+import functools
+import inspect
 import math
 import os
 from typing import Any
@@ -22,6 +24,70 @@ class InputError(ValueError):
 def is_concrete(x: Any) -> bool:
     """Whether ``x`` is a value rather than a tracer of ``jit``, ``vmap`` or ``grad``."""
     return not isinstance(x, jax.core.Tracer)
+
+
+def _described(value) -> str:
+    dtype = getattr(value, "dtype", None)
+    if dtype is not None and getattr(value, "shape", ()) != ():
+        return f"an array of {dtype}"
+    return f"{value!r}" if dtype is None else f"{value!r} ({dtype})"
+
+
+def real_dtype(name: str, value) -> None:
+    """Refuse ``value`` (concrete or traced) unless its type is a real number or an array of
+    integers or floats: booleans, strings, complex numbers, ``None`` and object arrays are
+    refused, never cast (NumPy would drop an imaginary part with only a warning)."""
+    if value is None or isinstance(value, (bool, np.bool_, str, bytes, complex, np.complexfloating)):
+        raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
+    dtype = getattr(value, "dtype", None)
+    if dtype is None:
+        try:
+            dtype = np.asarray(value).dtype
+        except (TypeError, ValueError):
+            raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.") from None
+    try:
+        kind = np.dtype(dtype).kind
+    except TypeError:  # a jax.random key's dtype
+        kind = "V"
+    if kind not in "iuf":
+        raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
+
+
+def reals(*names: str):
+    """Decorate a function so that its arguments ``names`` (where given and not ``None``) pass
+    ``real_dtype`` before it runs, under tracing too; the wrapped function keeps its name,
+    docstring and signature."""
+
+    def wrap(fn):
+        sig = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def checked(*args, **kwargs):
+            given = sig.bind(*args, **kwargs).arguments
+            for name in names:
+                if given.get(name) is not None:
+                    real_dtype(name, given[name])
+            return fn(*args, **kwargs)
+
+        return checked
+
+    return wrap
+
+
+def real_array(name: str, value) -> np.ndarray:
+    """``value`` (concrete) as a float NumPy array, after ``real_dtype``'s refusals."""
+    real_dtype(name, value)
+    return np.asarray(value, dtype=float)
+
+
+def real_number(name: str, value) -> float:
+    """``value`` as one real ``float`` (a Python, NumPy or 0-d JAX number), after ``real_dtype``."""
+    real_dtype(name, value)
+    if not is_concrete(value):
+        raise InputError(f"{name} must be a concrete number, not a value traced by jax.jit, vmap or grad.")
+    if np.ndim(value) != 0:
+        raise InputError(f"{name} must be one number, got an array of shape {np.shape(value)}.")
+    return float(value)
 
 
 def suggest(name: str, choices) -> str:
@@ -58,11 +124,9 @@ def seconds(name: str, value, accepted: str = "") -> float:
     """``value`` as a positive finite number of seconds; ``accepted`` names what else the
     caller takes (``", None or 'auto'"``)."""
     bad = InputError(f"{name} must be a positive finite number of seconds{accepted}, got {value!r}.")
-    if isinstance(value, bool):
-        raise bad
     try:
-        v = float(value)
-    except (TypeError, ValueError):
+        v = real_number(name, value)
+    except InputError:
         raise bad from None
     if not (math.isfinite(v) and v > 0):
         raise bad

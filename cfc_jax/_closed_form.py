@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from ._arm import TWO_LINK as arm
+from ._checks import reals
 from ._params import Params, xi_0
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
@@ -91,6 +92,7 @@ def _regimes(p: Params, h, F_bias=0.0):
     return contact, free
 
 
+@reals("h", "F_bias")
 @jax.jit
 def contact_margin(p: Params, h=None, F_bias=0.0):
     """``N = xi_0 (k_FP k_e + k_k) - k_k h + k_FP F_end (1 - k_e / k_e_hat) + F_bias`` [N]: contact
@@ -100,6 +102,7 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
     return xi_0(p) * (p.k_FP * p.k_e + p.k_k) - p.k_k * h + p.k_FP * p.F_end * _mismatch(p) + F_bias
 
 
+@reals("c_tau_d", "c_n")
 @functools.partial(jax.jit, static_argnames="iterations")
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
@@ -129,6 +132,7 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     return g_n - a12 / a11 * g_tau
 
 
+@reals("h", "F_bias")
 @jax.jit
 def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``,
@@ -201,6 +205,7 @@ def _response(p: Params, h, xi_init):
     return start_in, r0, r1, xi_b, t_sw, crosses
 
 
+@reals("t", "h", "xi_init")
 @jax.jit
 def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     r"""Time response of the reduced normal loop, cases 1-3 of section 4.
@@ -239,6 +244,7 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     )
 
 
+@reals("h")
 @jax.jit
 def edge_jump(p: Params, h=None):
     r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
@@ -260,6 +266,7 @@ def edge_jump(p: Params, h=None):
     return xi_flat + alpha * ds
 
 
+@reals("h", "xi_init")
 @jax.jit
 def peak_rate(p: Params, h=None, xi_init=None):
     """Largest ``|xi'|`` [m/s] after a sharp defect edge of depth ``h``, starting from

@@ -31,6 +31,7 @@ from ._arm import TWO_LINK as arm
 from ._arm import Trig
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
+from ._checks import check_choice
 from ._params import Params, k_e_hat
 from ._trajectory import desired_force, desired_tangential
 
@@ -303,6 +304,7 @@ def full_given_trig(p: Params, t, x: FullState, tr: Trig):
     return full(p, t, x, trig=lambda q1, q2, _: arm.kinematics_given(q1, q2, tr))[0]
 
 
+MODEL_NAMES = ("reduced", "full")
 MODELS = {"reduced": reduced, "full": full}
 # The signals from a state and its derivative, where a model has them apart (``reduced_signals``).
 SIGNALS = {"reduced": reduced_signals}
@@ -330,6 +332,7 @@ def initial_state(p: Params, model: str):
     """The start of section 5: the tool on the desired path at ``c_n = 0`` (the nominal
     surface; touching it with zero force where the real surface is nominal), moving
     with ``c_tau_d'(0)``; the force filter at the measured force."""
+    check_choice("model", model, MODEL_NAMES)
     pos_d, vel_d, _ = desired_tangential(p, jnp.zeros_like(p.c0))
     c_n = jnp.zeros_like(pos_d)
     if model == "reduced":

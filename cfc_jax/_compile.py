@@ -30,6 +30,8 @@ import shlex
 import jax
 import jax.numpy as jnp
 
+from ._checks import whole_number
+
 VECTOR_WIDTH = {"xla_cpu_prefer_vector_width": 512}
 LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -252,6 +254,7 @@ def use_host_devices(n: int) -> None:
     """Split this machine's CPU into ``n`` JAX devices (``jax_num_cpu_devices``), so a
     sweep's batch is sharded over ``n`` cores, and compile loops as single kernels
     (``use_loop_kernels``). Must run before any JAX computation."""
+    n = whole_number("use_host_devices: n (devices)", n, 1)
     use_loop_kernels()
     if backend_started():
         if len(jax.devices("cpu")) == n:

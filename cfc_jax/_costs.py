@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import InputError, check_choice, suggest
+from ._checks import InputError, check_choice, real_dtype, suggest
 from ._params import ARRAY_FIELDS
 from ._rollout import Rollout, simulate
 
@@ -36,12 +36,14 @@ class TrackingCost:
 
     def __init__(self, w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None):
         for name, w in (("w_F", w_F), ("w_xi", w_xi), ("w_u", w_u)):
+            real_dtype(f"tracking_cost: {name}", w)
             if not isinstance(w, jax.core.Tracer):
                 v = np.asarray(w, dtype=float)
                 if v.shape != () or not np.isfinite(v) or v < 0:
                     raise InputError(f"tracking_cost: {name} must be a finite number >= 0, got {w!r}.")
         for name, t in (("t_start", t_start), ("t_end", t_end)):
-            if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)):
+            if t is not None and not (isinstance(t, (int, float, np.integer, np.floating)) and not isinstance(t, bool)
+                                      and math.isfinite(t)):
                 raise InputError(f"tracking_cost: {name} must be a finite number of seconds, got {t!r}.")
         if t_end is not None and t_end < t_start:
             raise InputError(f"tracking_cost: t_end={t_end} s is before t_start={t_start} s.")

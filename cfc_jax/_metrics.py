@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _closed_loop, _compile
-from ._checks import InputError
+from ._checks import InputError, check_choice
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._params import Params
@@ -236,6 +236,8 @@ def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, sav
 def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg: int, save_every: int,
                     sampling=None, counts=None, key=None) -> dict:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
+    check_choice("model", model, tuple(_closed_loop.MODELS))
+    check_choice("integrator", integrator, tuple(INTEGRATORS))
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
                                                  save_every=save_every, sampling=sampling, counts=counts, key=key)
     xi_end = xi[-1]

@@ -34,7 +34,7 @@ import optax
 
 from . import _board, _compile
 from ._board import Board
-from ._checks import InputError, check_choice, seconds, whole_number
+from ._checks import InputError, check_choice, real_array, real_number, seconds, whole_number
 from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss
 from ._io import CfcWarning, Progress, code_version, write_npz
@@ -255,10 +255,7 @@ def _check_scenarios(params: Params, scenarios, gains=()) -> dict:
     for k, v in scenarios.items():
         if k in gains:
             raise InputError(f"scenarios[{k!r}]: {k} is one of the gains being optimized; it cannot also vary by scenario.")
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(f"scenarios[{k!r}] must be a 1-D array of numbers, got {v!r}.") from None
+        a = real_array(f"scenarios[{k!r}]", v)
         if a.ndim != 1 or a.size == 0:
             raise InputError(f"scenarios[{k!r}] must be a non-empty 1-D array, got shape {a.shape}.")
         params.replace(**{k: a})  # validates every value, naming the field
@@ -278,9 +275,9 @@ def _check_bounds(bounds, gains) -> dict:
         if g not in gains:
             raise InputError(f"bounds names {g!r}, which is not among the gains {gains}.")
         try:
-            lo, hi = (float(v) for v in b)
+            lo, hi = (real_number(f"bounds[{g!r}]", v) for v in b)
         except (TypeError, ValueError):
-            raise InputError(f"bounds[{g!r}] must be a pair (lo, hi), got {b!r}.") from None
+            raise InputError(f"bounds[{g!r}] must be a pair (lo, hi) of real numbers, got {b!r}.") from None
         if not (0 < lo <= hi and math.isfinite(hi)):
             raise InputError(f"bounds[{g!r}] = ({lo:g}, {hi:g}) must satisfy 0 < lo <= hi < inf "
                              "(gains are optimized as logarithms).")

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import InputError, is_concrete, suggest
+from ._checks import InputError, is_concrete, real_dtype, suggest
 
 PROFILES = ("step", "uniform", "cavity", "ramp", "sine")
 
@@ -181,13 +181,9 @@ class Params:
             )
         for name in ARRAY_FIELDS:
             value = getattr(self, name)
-            if isinstance(value, (bool, str)) or value is None:
-                raise InputError(f"Params.{name} must be a number or an array, got {value!r}.")
+            real_dtype(f"Params.{name}", value)
             if is_concrete(value):
-                try:
-                    arr = np.asarray(value, dtype=float)
-                except (TypeError, ValueError):
-                    raise InputError(f"Params.{name} must be a number or an array, got {value!r}.") from None
+                arr = np.asarray(value, dtype=float)
                 if arr.size == 0:
                     raise InputError(f"Params.{name} is an empty array; give a number or a non-empty array.")
                 _check(name, arr)
@@ -254,6 +250,21 @@ def _check_joint(p: Params) -> None:
     if all(is_concrete(v) for v in (a1, a2, a3)):
         if not np.all(np.asarray(a1) * np.asarray(a3) > np.asarray(a2) ** 2):
             raise InputError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
+
+
+def check_one_set(p: Params, what: str, batch_hint: str, concrete: bool = False) -> None:
+    """Refuse a batched ``Params`` (a field of shape other than ``()``) with one line that says
+    "batched", names the field and ``batch_hint`` (where to ``vmap``); ``concrete``: refuse
+    traced fields too (for what computes with NumPy)."""
+    for k in ARRAY_FIELDS:
+        v = getattr(p, k)
+        if concrete and not is_concrete(v):
+            raise InputError(f"{what} computes with NumPy and needs concrete parameters, but params.{k} is traced "
+                             "(inside jax.jit, vmap or grad): call it outside, or close over the parameters as "
+                             "constants.")
+        shape = np.shape(v)
+        if shape != ():
+            raise InputError(f"{what} runs one parameter set, but params.{k} is batched (shape {shape}): {batch_hint}.")
 
 
 def _flatten_with_keys(p: Params):

@@ -18,7 +18,7 @@ from . import _closed_loop
 from ._checks import InputError, check_choice, is_concrete, mem_available, seconds, whole_number
 from ._environment import surface
 from ._io import CfcWarning
-from ._params import ARRAY_FIELDS, Params
+from ._params import ARRAY_FIELDS, Params, check_one_set
 from ._stability import max_stable_dt
 from ._trajectory import desired_tangential
 
@@ -44,13 +44,10 @@ def rollout_bytes(model: str, n_samples: int) -> float:
 
 def check_unbatched(p: Params, what: str = "simulate") -> None:
     """Refuse a batched ``Params`` outside ``vmap`` with one line naming the field."""
-    for k in ARRAY_FIELDS:
-        shape = np.shape(getattr(p, k))
-        if shape != ():
-            raise InputError(
-                f"{what} runs one parameter set, but params.{k} has shape {shape}: batch with jax.vmap "
-                f"(e.g. jax.vmap(lambda v: cfc_jax.simulate(p.replace({k}=v)))(values)) or use cfc_jax.sweep."
-            )
+    batched = [k for k in ARRAY_FIELDS if np.shape(getattr(p, k)) != ()]
+    k = batched[0] if batched else "k_k"
+    check_one_set(p, what, f"batch with jax.vmap (e.g. jax.vmap(lambda v: cfc_jax.simulate(p.replace({k}=v)))(values)) "
+                           "or use cfc_jax.sweep")
 
 
 def _nice_floor(x: float) -> float:

@@ -27,13 +27,14 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
 import sys
 
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from ._checks import InputError
+from ._checks import InputError, seconds, whole_number
 from ._compile import use_host_devices, use_loop_kernels
 
 
@@ -46,21 +47,58 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
 
     ``timeout`` [s]: how long JAX waits for every process to join (its
     ``initialization_timeout``); past it, JAX aborts the process (a C++ fatal error, not an
-    exception). Two processes given the same id abort the same way."""
-    use_loop_kernels()
+    exception). Two processes given the same id abort the same way.
+
+    Every argument is checked before anything starts; process 0 also checks that the
+    coordinator's port is free on this machine (gRPC crashes on a port in use)."""
+    timeout = seconds("timeout", timeout)
     if host_devices is not None:
-        use_host_devices(int(host_devices))
-    if jax.config.jax_cpu_collectives_implementation in (None, "", "none"):
-        # processes exchange results through CPU collectives; gloo ships with jaxlib
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        host_devices = whole_number("host_devices", host_devices, 1)
     if (coordinator is None) != (num_processes is None) or (coordinator is None) != (process_id is None):
         raise InputError("give the coordinator (HOST:PORT), the number of processes and this process's id "
                          "together, or none of them (a cluster launcher's environment).")
-    if num_processes is not None and not 0 <= int(process_id) < int(num_processes):
-        raise InputError(f"process_id must be in 0 .. {int(num_processes) - 1}, got {process_id}.")
-    jax.distributed.initialize(coordinator, None if num_processes is None else int(num_processes),
-                               None if process_id is None else int(process_id),
+    if num_processes is not None:
+        num_processes = whole_number("num_processes", num_processes, 1)
+        process_id = whole_number("process_id", process_id, 0)
+        if process_id >= num_processes:
+            raise InputError(f"process_id must be in 0 .. {num_processes - 1}, got {process_id}.")
+        host, port = coordinator_address(coordinator)
+        if process_id == 0:
+            _check_port_free(host, port)
+    use_loop_kernels()
+    if host_devices is not None:
+        use_host_devices(host_devices)
+    if jax.config.jax_cpu_collectives_implementation in (None, "", "none"):
+        # processes exchange results through CPU collectives; gloo ships with jaxlib
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes, process_id,
                                initialization_timeout=max(1, int(round(timeout))))
+
+
+def coordinator_address(coordinator) -> tuple[str, int]:
+    """``(host, port)`` of ``"HOST:PORT"``, the port a whole number in 1 .. 65535."""
+    if not isinstance(coordinator, str) or coordinator.count(":") < 1:
+        raise InputError(f"coordinator must be 'HOST:PORT' (e.g. '127.0.0.1:12345'), got {coordinator!r}.")
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise InputError(f"coordinator must be 'HOST:PORT' with a port in 1 .. 65535, got {coordinator!r}.")
+    return host.strip("[]"), int(port)
+
+
+def _check_port_free(host: str, port: int) -> None:
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as e:
+        raise InputError(f"coordinator host {host!r} cannot be resolved: {e.strerror or e}.") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        # as gRPC binds: a port in TIME_WAIT is free, one that something listens on is not
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("", port) if family == socket.AF_INET else addr)
+        except OSError:
+            raise InputError(f"the coordinator's port {port} is in use on this machine: give another "
+                             "(--coordinator HOST:PORT), or stop what holds it.") from None
 
 
 def rank() -> tuple[int, int]:
@@ -117,6 +155,16 @@ def agree(text: str, what: str) -> None:
         raise InputError(f"the processes do not run the same {what}: process(es) {differ} differ from process 0 "
                          "(grid, parameters, model, step, chunk size, code, dtype, or loop kernels: XLA_FLAGS and "
                          "CFC_JAX_LOOP_KERNELS). Give every process the same command and environment.")
+
+
+def agree_devices() -> None:
+    """Refuse (on every process alike) when the processes have different numbers of local
+    devices: the chunks are split over the devices, so the processes' blocks would not match."""
+    counts = _gather(np.array([len(jax.local_devices())], dtype=np.uint32))[:, 0].tolist()
+    if len(set(counts)) > 1:
+        each = ", ".join(f"process {i}: {c}" for i, c in enumerate(counts))
+        raise InputError(f"the processes have different numbers of devices ({each}); give every process the same "
+                         "--devices (host_devices).")
 
 
 MESSAGE_BYTES = 1024

@@ -40,8 +40,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import TWO_LINK as arm
-from ._integrators import amplification
-from ._params import Params
+from ._closed_loop import MODELS
+from ._integrators import INTEGRATORS, amplification
+from ._checks import check_choice, seconds
+from ._params import Params, check_one_set
 from ._trajectory import desired_tangential
 
 
@@ -66,7 +68,12 @@ def _np(x):
 
 def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -> list[tuple[complex, str]]:
     """Eigenvalues [1/s] of the linearized closed loop, each with a label (``sampled``: of
-    the plant between control instants, which is what bounds the integration step)."""
+    the plant between control instants, which is what bounds the integration step).
+
+    ``model``: one of ``MODELS``; ``p``: one concrete parameter set (NumPy computes the roots)."""
+    check_choice("model", model, MODELS)
+    check_one_set(p, "modes", "call it once per set, or max_stable_dts for a sequence of sets", concrete=True)
+    t_final = seconds("t_final", t_final)
     k_P, k_V, k_e = _np(p.k_P), _np(p.k_V), _np(p.k_e)
     k_FP, k_FV, k_k, k_c = _np(p.k_FP), _np(p.k_FV), _np(p.k_k), _np(p.k_c)
     one_minus_r = _np(p.k_e_error) / (1.0 + _np(p.k_e_error))  # 1 - k_e / k_e_hat
@@ -146,6 +153,7 @@ def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float
 
     Needs concrete, unbatched parameters.
     """
+    check_choice("integrator", integrator, tuple(INTEGRATORS))
     ms = modes(p, model, t_final, sampled)
     (bound,), (worst,) = _limits([ms], integrator)
     return float(bound), ms[int(worst)]
@@ -154,5 +162,6 @@ def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float
 def max_stable_dts(ps, model: str, integrator: str = "rk4", t_final: float = 10.0, sampled: bool = False):
     """``max_stable_dt``'s bounds [s] for a sequence of concrete, unbatched parameters, as one
     array ``(n,)``: the same numbers, found together."""
+    check_choice("integrator", integrator, tuple(INTEGRATORS))
     ms = [modes(p, model, t_final, sampled) for p in ps]
     return _limits(ms, integrator)[0] if ms else np.zeros(0)

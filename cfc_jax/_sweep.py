@@ -25,7 +25,7 @@ import numpy as np
 
 from . import _board, _closed_loop, _compile, _processes, _store
 from ._board import Board, Sampling
-from ._checks import InputError, check_choice, check_memory, seconds, whole_number
+from ._checks import InputError, check_choice, check_memory, real_array, seconds, whole_number
 from ._closed_form import CLOSED_FORM_UNITS, peak_rate, steady_state
 from ._compile import compiler_options
 from ._integrators import INTEGRATORS
@@ -100,7 +100,7 @@ def _grid_axes(params: Params, grid: dict) -> dict:
     for name, values in grid.items():
         if name not in ARRAY_FIELDS:
             raise InputError(f"grid names an unknown or non-sweepable field {name!r}." + suggest(name, ARRAY_FIELDS))
-        v = np.asarray(values, dtype=float)
+        v = real_array(f"grid axis {name!r}", values)
         if v.ndim != 1 or v.size == 0:
             raise InputError(f"grid axis {name!r} must be a non-empty 1-D array, got shape {v.shape}.")
         check_values(params, **{name: v})  # every value, as params.replace would, naming the field
@@ -302,6 +302,8 @@ def plan_everywhere(params: Params, grid: dict, out: str | None = None, **settin
     """``plan_sweep`` on every process of a multi-process run, refused on every process alike
     if any refuses (so none waits at a gather for one that has stopped), the plans compared
     (one identity), and ``out`` checked by process 0, which alone touches the store."""
+    if _processes.rank()[1] > 1:
+        _processes.agree_devices()
     plan = _processes.shared(lambda: plan_sweep(params, grid, **settings), "sweep", lead_only=False)
     if _processes.rank()[1] > 1:
         _processes.agree(plan.identity_text, "sweep")

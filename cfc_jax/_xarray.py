@@ -73,7 +73,15 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
     nb = t.ndim - 1
     if batch_dims is None:
         batch_dims = tuple(f"batch{i}" for i in range(nb))
+    if isinstance(batch_dims, str):  # one name, not its letters
+        batch_dims = (batch_dims,)
     batch_dims = tuple(batch_dims)
+    taken = {"t", "joint", "axis"}
+    if any(not isinstance(d, str) or not d for d in batch_dims):
+        raise InputError(f"batch_dims must be names (strings), got {batch_dims!r}.")
+    if len(set(batch_dims)) != len(batch_dims) or taken & set(batch_dims):
+        raise InputError(f"batch_dims={batch_dims!r} must be distinct names other than {sorted(taken)} "
+                         "(the rollout's own dimensions).")
     if len(batch_dims) != nb:
         raise InputError(f"this rollout has {nb} batch axes (t has shape {t.shape}); got batch_dims={batch_dims}.")
     if nb and np.ptp(t.reshape(-1, t.shape[-1]), axis=0).max() > 0:
@@ -95,5 +103,10 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
     for d, vals in (coords or {}).items():
         if d not in batch_dims:
             raise InputError(f"coords names {d!r}, which is not one of the batch dimensions {batch_dims}.")
-        cs[d] = (d, np.asarray(vals))
+        vals = np.asarray(vals)
+        size = t.shape[batch_dims.index(d)]
+        if vals.shape != (size,):
+            raise InputError(f"coords[{d!r}] must hold {size} values (the length of batch dimension {d!r}), "
+                             f"got shape {vals.shape}.")
+        cs[d] = (d, vals)
     return xr.Dataset(data, coords=cs, attrs={"title": "cfc_jax rollout", "Conventions": "CF-1.8"})

@@ -191,7 +191,7 @@ def test_underestimated_stiffness_destabilizes_where_the_linear_analysis_says():
 @pytest.mark.parametrize("kw,match", [
     (dict(control_period=1.5e-4), "not a whole multiple of dt"),
     (dict(sensor_period=2.5e-5), "not a whole multiple of dt"),
-    (dict(control_period=-1e-3), "positive number of seconds"),
+    (dict(control_period=-1e-3), "positive finite number of seconds"),
     (dict(sensor_period=1e-4, delay=5000), "not shorter than the run"),
     (dict(sensor_period=1e-4, delay=1.5), "whole number"),
     (dict(delay=2), "give sensor_period"),
@@ -206,7 +206,7 @@ def test_board_settings_are_refused_with_one_line(kw, match):
 def test_noise_and_models_are_refused_with_one_line():
     for p, kw, match in [
         (_rest(sigma_F=0.05), dict(sensor_period=1e-4), "needs a key"),
-        (_rest(sigma_q=1e-5), dict(), "give sensor_period"),
+        (_rest(sigma_q=1e-5), dict(), "board=Board\\(sensor_period"),
         (_rest(), dict(model="reduced", control_period=1e-3), "model='full'"),
     ]:
         with pytest.raises(ValueError, match=match) as e:

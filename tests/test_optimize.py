@@ -385,7 +385,7 @@ def test_pareto_front_checks_its_parameters_as_simulate_does():
     # its programs take the parameters as arguments (traced there): the checks that need
     # their values run before, as simulate's would (noise refused, the reduced model's limits warned of)
     p = cfc_jax.case_study_params()
-    with pytest.raises(ValueError, match="noise is drawn per sensor sample"):
+    with pytest.raises(ValueError, match="draw noise per sensor sample"):
         cfc_jax.pareto_front(p.replace(sigma_F=1.0), [1e6], t_final=0.05, dt=1e-3, steps=0)
     with pytest.warns(cfc_jax.CfcWarning, match="underestimated stiffness"):
         cfc_jax.pareto_front(p.replace(k_e_error=-0.1), [1e6], t_final=0.05, dt=1e-3, steps=0)

@@ -24,8 +24,8 @@ import cfc_jax
         ("k_k", -1.0, r"k_k \[N/m\] must be >= 0"),
         ("mu", -0.1, "mu"),
         ("w_f", 0.0, "w_f"),
-        ("k_e", "stiff", "k_e must be a number"),
-        ("k_k", None, "k_k must be a number"),
+        ("k_e", "stiff", "k_e must be a real number"),
+        ("k_k", None, "k_k must be a real number"),
     ],
 )
 def test_invalid_field_raises(field, value, match):
@@ -42,7 +42,7 @@ def test_batched_concrete_values_are_validated():
 
 def test_batched_params_without_vmap_is_refused_with_a_clear_message():
     p = cfc_jax.case_study_params(k_k=np.array([100.0, 200.0]))
-    with pytest.raises(ValueError, match=r"params.k_k has shape \(2,\).*jax.vmap"):
+    with pytest.raises(ValueError, match=r"params.k_k is batched \(shape \(2,\)\).*jax.vmap"):
         cfc_jax.simulate(p, t_final=0.1)
 
 

@@ -3,6 +3,7 @@ returns its summary (``text``: the lines printed; the rest goes to ``summary.jso
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -14,7 +15,7 @@ import numpy as np
 
 from .._board import Board, asks_for_board
 from .._board import plan as plan_board
-from .._checks import check_memory
+from .._checks import InputError, check_memory
 from .._closed_form import steady_state
 from .._closed_loop import MODELS
 from .._compile import compiler_options, loop_kernels, use_host_devices
@@ -23,7 +24,7 @@ from .._io import atomic_write, check_folder, code_version, package_version, ver
 from .._metrics import settled
 from .._optimize import optimize_gains, plan_optimize
 from .._planning import check_workspace, plan_steps, resolve_dt, rollout_bytes
-from .._processes import start_processes
+from .._processes import coordinator_address, start_processes
 from .._rollout import simulate
 from .._sweep import plan_everywhere, sweep
 from .._xarray import INSTALL
@@ -246,12 +247,17 @@ def check_process_args(args) -> None:
     if any(v is not None for v in explicit) and any(v is None for v in explicit):
         raise UsageError("a multi-process sweep needs --coordinator HOST:PORT, --num-processes N and "
                          "--process-id I together (or --cluster).")
+    if args.num_processes is not None and args.num_processes < 1:
+        raise UsageError(f"--num-processes must be >= 1, got {args.num_processes}.")
     if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
         raise UsageError(f"--process-id must be in 0 .. {args.num_processes - 1}, got {args.process_id}.")
-    if args.join_timeout is not None and args.join_timeout < 1:
-        raise UsageError(f"--join-timeout must be >= 1 s, got {args.join_timeout}.")
-    if args.coordinator is not None and (":" not in args.coordinator or not args.coordinator.rsplit(":", 1)[1].isdigit()):
-        raise UsageError(f"--coordinator {args.coordinator!r}: expected HOST:PORT.")
+    if args.join_timeout is not None and not (math.isfinite(args.join_timeout) and args.join_timeout >= 1):
+        raise UsageError(f"--join-timeout must be a finite number >= 1 s, got {args.join_timeout}.")
+    if args.coordinator is not None:
+        try:
+            coordinator_address(args.coordinator)
+        except InputError as e:
+            raise UsageError(f"--coordinator {args.coordinator!r}: expected HOST:PORT with a port in 1 .. 65535.") from e
 
 
 def join_processes(args) -> None:

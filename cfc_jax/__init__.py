@@ -14,12 +14,14 @@ from ._closed_form import (
     CLOSED_FORM_UNITS,
     ClosedForm,
     SteadyState,
+    Twin,
     closed_form,
     contact_margin,
     edge_jump,
     peak_rate,
     rest_bias,
     steady_state,
+    twin,
 )
 from ._closed_loop import MODELS, FullState, ReducedState, initial_state, reduced_normal_rate
 from ._compile import compiler_options, loop_kernels, use_host_devices, use_loop_kernels
@@ -73,6 +75,7 @@ __all__ = [
     "SweepPlan",
     "SweepResult",
     "TrackingCost",
+    "Twin",
     "adam_optimizer",
     "case_study_params",
     "check_workspace",
@@ -109,6 +112,7 @@ __all__ = [
     "surface",
     "sweep",
     "tracking_cost",
+    "twin",
     "use_host_devices",
     "use_loop_kernels",
     "xi_0",

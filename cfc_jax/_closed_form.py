@@ -38,8 +38,10 @@ import jax
 import jax.numpy as jnp
 
 from ._arm import TWO_LINK as arm
-from ._checks import reals
+from ._checks import check_choice, reals, seconds
+from ._environment import surface_and_slope
 from ._params import Params, xi_0
+from ._trajectory import desired_tangential
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
 # was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
@@ -53,6 +55,7 @@ CLOSED_FORM_UNITS = {
     "tau": "s",
     "in_contact": "bool",
     "xi_dot_max": "m/s",
+    "at_rest": "bool",
 }
 
 
@@ -279,3 +282,49 @@ def peak_rate(p: Params, h=None, xi_init=None):
     rate0 = jnp.abs(b0 - a0 * xi_init) / c0
     rate_sw = jnp.abs(contact_margin(p, h)) / c1
     return jnp.maximum(rate0, jnp.where(crosses, rate_sw, 0.0))
+
+
+# A run ends at rest only where the surface under the tool is still: its rate times the loop's
+# time constant (the lag of a first-order loop behind a ramp) must stay below this share of
+# the end's defect depth or press depth ``|xi_0|``, whichever is larger.
+AT_REST_RTOL = 1e-4
+
+
+class Twin(NamedTuple):
+    """The closed form of what a run ends in (``twin``): its steady state, and whether the run
+    can end at rest at all (arrays broadcast)."""
+
+    steady: SteadyState
+    h_end: jnp.ndarray  # [m] the surface under the tool at the end
+    F_bias: jnp.ndarray  # [N] the arm model error's residual force there (full model)
+    at_rest: jnp.ndarray  # bool: the surface under the tool is still at the end
+
+
+def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
+    r"""The closed-form steady state of what ``simulate(p, model, t_final)`` ends in.
+
+    Every field that moves the end's steady state is in it: the surface under the tool at
+    the end, ``h_end = s(c_tau_d(t_final))`` (the profile, ``x_defect``, ``L_defect``, the
+    trajectory; the run may end before the defect or past a finite cavity), the stiffness
+    estimate (``k_e_error``), and in the full model the arm model error (``arm_error``,
+    ``payload``) as the residual force ``F_bias = rest_bias(p, c_tau_d, c_n)`` at rest (the
+    reduced model has no arm). ``at_rest`` is false where the surface still moves under the
+    tool at the end (a waviness or a ramp passed over at speed): there the run has no steady
+    state and the twin is no comparison. A noise-free board leaves the fixed point where it
+    is (every held and filtered signal is constant there); noise does not, and the twin is
+    then the noise-free loop's.
+    """
+    check_choice("model", model, ("reduced", "full"))
+    t_final = seconds("t_final", t_final)
+    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
+    h_end, slope = surface_and_slope(p, x_end)
+    ss = steady_state(p, h_end)
+    F_bias = 0.0 * ss.xi
+    if model == "full":
+        # exactly 0 without an arm model error (rest_bias computes it to round-off, ~1e-17 N)
+        F_bias = jnp.where((p.arm_error != 0) | (p.payload != 0), rest_bias(p, x_end, ss.c_n), 0.0)
+        ss = steady_state(p, h_end, F_bias)
+    rate = slope * v_end  # [m/s] of the surface under the tool
+    lag = jnp.where(rate == 0, 0.0, jnp.abs(rate) * jnp.where(jnp.isfinite(ss.tau), ss.tau, jnp.inf))
+    at_rest = lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))
+    return Twin(ss, h_end, F_bias, at_rest)

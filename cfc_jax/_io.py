@@ -81,10 +81,15 @@ def check_folder(out: str, label: str) -> None:
     file, writable. ``ValueError`` in one line starting with ``label`` otherwise."""
     if not out or not out.strip():
         raise InputError(f"{label.split('=')[0]} is empty; give a folder name.")
+    if os.path.lexists(out) and not os.path.exists(out):
+        raise InputError(f"{label} is a symbolic link to nothing (dangling, or a loop of links); remove it or "
+                         "give another folder.")
     if os.path.exists(out) and not os.path.isdir(out):
         raise InputError(f"{label} is a file, not a folder.")
     parent = os.path.abspath(out)
     while not os.path.exists(parent):
+        if os.path.lexists(parent):
+            raise InputError(f"{label}: {parent} is a symbolic link to nothing (dangling, or a loop of links).")
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
         raise InputError(f"{label}: {parent} is a file, so no folder can be made under it.")

@@ -592,10 +592,23 @@ class _Progress:
                   **{f"state_{i}": np.asarray(v) for i, v in enumerate(flat)})
 
 
+def _first_iterate(plan: OptimizePlan):
+    lo, hi = plan.log_bounds()
+    return jnp.clip(jnp.log(jnp.asarray(plan.start_gains)), jnp.asarray(lo), jnp.asarray(hi))
+
+
+def check_start(plan: OptimizePlan, optimizer=None) -> None:
+    """Refuse (``InputError``) an optimization whose every scenario diverges at the start
+    gains, as ``optimize_gains`` would, before anything is written: the command line's
+    precheck. Its forward program is the one ``optimize_gains`` then reuses."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CfcWarning)  # optimize_gains warns of the set-aside ones itself
+        _set_aside(plan, _Programs(plan, optimizer), _first_iterate(plan))
+
+
 def _start(plan: OptimizePlan, programs: _Programs) -> tuple[_Progress, str]:
     """The first iterate (or the checkpoint's), and the identity a checkpoint is keyed on."""
-    lo, hi = plan.log_bounds()
-    x = jnp.clip(jnp.log(jnp.asarray(plan.start_gains)), jnp.asarray(lo), jnp.asarray(hi))
+    x = _first_iterate(plan)
     state = strongly_typed(programs.opt.init(x))
     run = _Progress(x, state, _set_aside(plan, programs, x))
     leaves, treedef = jax.tree_util.tree_flatten(state)

@@ -26,7 +26,7 @@ import numpy as np
 from . import _board, _closed_loop, _compile, _processes, _store
 from ._board import Board, Sampling
 from ._checks import InputError, check_choice, check_memory, real_array, seconds, whole_number
-from ._closed_form import CLOSED_FORM_UNITS, peak_rate, steady_state
+from ._closed_form import CLOSED_FORM_UNITS, peak_rate, twin
 from ._compile import compiler_options
 from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
@@ -55,8 +55,11 @@ class SweepResult:
 
     Simulated (in the defect, see ``sweep``): ``xi_ss, F_err_ss, F_en_ss, xi_max,
     xi_dot_max, F_err_rms, contact_lost, settling_time, settled, diverged, t_diverged``;
-    ``closed_form``: the steady-state twins from ``steady_state`` and ``peak_rate``
-    (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``). ``units`` maps every
+    ``closed_form``: the closed-form twins of what each run ends in (``twin``: the surface
+    under the tool at the end, the stiffness estimate and, in the full model, the arm model
+    error) and ``peak_rate`` (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``), with
+    ``at_rest``: where it is false the surface still moves under the tool at the end, the run
+    has no steady state and the steady twins are NaN. ``units`` maps every
     name to its unit; ``info`` records how the sweep was run.
     """
 
@@ -242,8 +245,9 @@ def _chunking(chunk_size, total: int, n_dev: int) -> tuple[int, int, int]:
 
 def _identity(params: Params, axes: dict, fixed: dict, model, integrator, t_final, dt, n_seg, save_every, chunk,
               sampling, key, code) -> dict:
-    """What a store is keyed on: a rerun with the same identity resumes it."""
-    return dict(
+    """What a store is keyed on: a rerun with the same identity resumes it. Returned as its own
+    JSON round trip (tuples as lists, keys as strings), so that it equals what a manifest reads back."""
+    ident = dict(
         format=_store.FORMAT, model=model, integrator=integrator, t_final=t_final, dt=dt, n_seg=n_seg,
         save_every=save_every, chunk_size=chunk, dtype=str(jnp.result_type(float)), profile=params.profile,
         board=None if sampling is None else dict(control_steps=sampling.n_control, sensor_steps=sampling.n_sensor,
@@ -257,6 +261,7 @@ def _identity(params: Params, axes: dict, fixed: dict, model, integrator, t_fina
         # between the two, so a store's chunks all come from one (use_loop_kernels)
         xla_loop_kernels=_compile.loop_kernels(),
     )
+    return json.loads(json.dumps(ident))
 
 
 def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: float = 10.0, dt: float | None = None,
@@ -404,7 +409,7 @@ def _share_stored(plan: SweepPlan, stored: np.ndarray, results: dict) -> None:
 
 def _collect(plan: SweepPlan, results: dict, computed: int, wall: float) -> SweepResult:
     metrics = {k: v.reshape(plan.shape) for k, v in results.items()}
-    cf = _closed_form_grid(plan.params, plan.axes, plan.shape)
+    cf = _closed_form_grid(plan)
     units = {**{k: UNITS[k] for k in plan.axes}, **METRIC_UNITS}
     info = dict(
         plan.identity, n_combinations=plan.total, n_chunks=plan.n_chunks, devices=[str(d) for d in plan.devices],
@@ -573,13 +578,19 @@ def _compiled_metrics(params: Params, swept: tuple, devices: tuple, tile: int, *
     return _COMPILED[key]
 
 
-def _closed_form_grid(params: Params, axes: dict, shape: tuple) -> dict:
+def _closed_form_grid(plan: SweepPlan) -> dict:
+    axes, params = plan.axes, plan.params
     mesh = np.meshgrid(*axes.values(), indexing="ij")
     leaves = [jnp.asarray(mesh[list(axes).index(k)]) if k in axes else getattr(params, k) for k in ARRAY_FIELDS]
     p = from_leaves(params.profile, leaves)
-    ss = steady_state(p)
+    tw = twin(p, plan.model, plan.t_final)
+    ss = tw.steady
+
+    def steady(v):  # no steady twin where the run cannot end at rest
+        return jnp.where(tw.at_rest, v, jnp.nan)
+
     out = dict(
-        xi_ss=ss.xi, F_err_ss=ss.F_err, F_en_ss=ss.F_en, tau=ss.tau, in_contact=ss.in_contact,
-        xi_dot_max=peak_rate(p),
+        xi_ss=steady(ss.xi), F_err_ss=steady(ss.F_err), F_en_ss=steady(ss.F_en), tau=steady(ss.tau),
+        in_contact=ss.in_contact, xi_dot_max=peak_rate(p), at_rest=tw.at_rest,
     )
-    return {k: np.broadcast_to(np.asarray(v), shape).copy() for k, v in out.items()}
+    return {k: np.broadcast_to(np.asarray(v), plan.shape).copy() for k, v in out.items()}

@@ -37,12 +37,15 @@ def main(argv=None):
     fig14(full, red, path=path, title="Fig 14: section 5.2, full model (solid) and reduced model (dashed)")
     t = np.asarray(full.t)
     after = t > 0.5
-    ss = cfc_jax.steady_state(p)
+    # the closed form of what the full run ends in (the surface under the tool at t_final)
+    tw = cfc_jax.twin(p, "full", args.t_final)
+    ss = tw.steady
     out = {
         "jax": jax.__version__, "png": path, "dt_full": args.dt, "diverged": bool(full.diverged),
         "full_end": {k: float(getattr(full, k)[-1]) for k in ("xi", "F_err", "F_en")},
         "reduced_end": {k: float(getattr(red, k)[-1]) for k in ("xi", "F_err", "F_en")},
-        "closed_form": {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en)},
+        "closed_form": {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en),
+                        "h_end": float(tw.h_end), "at_rest": bool(tw.at_rest)},
         "max_abs_difference_after_0.5s": {
             k: float(np.max(np.abs(np.asarray(getattr(full, k))[after] - np.asarray(getattr(red, k))[after])))
             for k in ("F_en", "xi", "U_n", "U_v")

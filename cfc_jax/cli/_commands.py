@@ -16,13 +16,13 @@ import numpy as np
 from .._board import Board, asks_for_board
 from .._board import plan as plan_board
 from .._checks import InputError, check_memory
-from .._closed_form import steady_state
+from .._closed_form import twin
 from .._closed_loop import MODELS
 from .._compile import compiler_options, loop_kernels, use_host_devices
 from .._costs import tracking_cost
 from .._io import atomic_write, check_folder, code_version, package_version, version_text
 from .._metrics import settled
-from .._optimize import optimize_gains, plan_optimize
+from .._optimize import check_start, optimize_gains, plan_optimize
 from .._planning import check_workspace, plan_steps, resolve_dt, rollout_bytes
 from .._processes import coordinator_address, start_processes
 from .._rollout import simulate
@@ -42,6 +42,8 @@ def scenario_from_args(args):
             raise UsageError(f"--grid {g!r}: expected NAME=AXIS.")
         k, v = (s.strip() for s in g.split("=", 1))
         raw.setdefault("grid", {})[k] = v
+    if getattr(args, "float32", False):  # recorded, so that --config out/scenario.toml reruns in it
+        raw["dtype"] = "float32"
     return raw, resolve(raw)
 
 
@@ -113,8 +115,8 @@ def precheck(args, raw, scenario) -> None:
             _precheck_simulate(p, scenario, m)
     if args.command == "sweep":  # the sweep's own checks, nothing computed or written
         plan_everywhere(p, _grid(scenario), out=os.path.join(args.out, "sweep"), **_sweep_settings(args, scenario))
-    if args.command == "optimize":
-        plan_optimize(**_optimize_settings(scenario))
+    if args.command == "optimize":  # with the forward run at the start gains: all diverging is refused here
+        check_start(plan_optimize(**_optimize_settings(scenario)))
 
 
 def _precheck_simulate(p, scenario, model: str) -> None:
@@ -129,9 +131,10 @@ def _precheck_simulate(p, scenario, model: str) -> None:
         check_workspace(p, scenario["t_final"])
 
 
-def set_precision(args):
-    """float64 unless ``--float32``; JAX's persistent compilation cache for reruns."""
-    if not getattr(args, "float32", False):
+def set_precision(args, scenario=None):
+    """float64 unless ``--float32`` or the scenario's ``dtype = "float32"``; JAX's persistent
+    compilation cache for reruns."""
+    if not (getattr(args, "float32", False) or (scenario or {}).get("dtype") == "float32"):
         jax.config.update("jax_enable_x64", True)
     # Reruns of a command compile the same programs: keep them in JAX's persistent
     # cache (CFC_JAX_CACHE_DIR; empty to switch it off).
@@ -152,7 +155,7 @@ def simulate_cmd(args, raw, scenario) -> dict:
     """Run the scenario's model(s), plot Fig 14, and summarize the end against the closed form."""
     p = build_params(scenario)
     models = simulate_models(args, raw, scenario)
-    runs, summary = {}, {"scenario": scenario, "dtype": "float32" if args.float32 else "float64",
+    runs, summary = {}, {"scenario": scenario, "dtype": scenario["dtype"],
                          "jax": jax.__version__, "version": package_version(), "code": code_version()}
     t_end = scenario["t_final"]
     for m in models:
@@ -177,9 +180,8 @@ def simulate_cmd(args, raw, scenario) -> dict:
         if t_end > 3.5:
             summary[m]["flat_steady"] = _window_mean(r, 2.5, 3.5)
         summary[m]["cavity_steady"] = summary[m]["end_steady"]
-    ss = steady_state(p)
-    summary["closed_form"] = {"xi": float(ss.xi), "F_err": float(ss.F_err), "F_en": float(ss.F_en),
-                              "tau": float(ss.tau), "in_contact": bool(ss.in_contact)}
+    twins = {m: _twin_summary(board_for(p, scenario, m)[0], m, t_end, scenario) for m in models}
+    summary["closed_form"] = twins
     plot = os.path.join(args.out, "fig14.png")
     from .._plots import fig14  # matplotlib where a plot is drawn (see _xi_plot)
 
@@ -190,14 +192,21 @@ def simulate_cmd(args, raw, scenario) -> dict:
              f"k_k = {float(p.k_k):g}, k_c = {float(p.k_c):g}, k_e = {float(p.k_e):g}",
              ("values at the end (mean over the last 10 % of the run; NOT a steady state where marked):"
               if any_unsettled else "steady state at the end (mean over the last 10 % of the run):"),
-             f"  {'':14s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
+             f"  {'':20s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
     if base_is_paper(raw):
-        lines.append(f"  {'paper (5.2)':14s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
-    lines.append(f"  {'closed form':14s}{float(ss.xi):>14.6f}{float(ss.F_err):>12.4f}{float(ss.F_en):>12.4f}")
+        lines.append(f"  {'paper (5.2)':20s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
+    for m in models:
+        tw = twins[m]
+        label = "closed form" if len(models) == 1 else f"closed form, {m}"
+        if tw["xi"] is None:
+            lines.append(f"  {label:20s}{'none':>14s}   ({tw['note']})")
+        else:
+            note = f"   ({tw['note']})" if tw["note"] else ""
+            lines.append(f"  {label:20s}{tw['xi']:>14.6f}{tw['F_err']:>12.4f}{tw['F_en']:>12.4f}{note}")
     for m in models:
         s = summary[m]["end_steady"]
         mark = "" if summary[m]["settled"] else "   (not settled)"
-        lines.append(f"  {m + ' model':14s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}{mark}")
+        lines.append(f"  {m + ' model':20s}{s['xi']:>14.6f}{s['F_err']:>12.4f}{s['F_en']:>12.4f}{mark}")
     for m in models:
         s = summary[m]
         if s["diverged"]:
@@ -210,6 +219,24 @@ def simulate_cmd(args, raw, scenario) -> dict:
     lines.append(f"wrote {plot}, summary.json and scenario.toml to {args.out}")
     summary["text"] = lines
     return summary
+
+
+def _twin_summary(p, model: str, t_final: float, scenario: dict) -> dict:
+    """The closed form of what ``model``'s run ends in (``twin``), with a note of what it leaves
+    out: ``xi`` etc. ``None`` where the run cannot end at rest."""
+    tw = twin(p, model, t_final)
+    ss = tw.steady
+    out = {"h_end": float(tw.h_end), "F_bias": float(tw.F_bias), "at_rest": bool(tw.at_rest), "note": ""}
+    if not bool(tw.at_rest):
+        out.update(xi=None, F_err=None, F_en=None, tau=None, in_contact=None,
+                   note=f"no steady state: the {p.profile} surface still moves under the tool at t = {t_final:g} s")
+        return out
+    out.update(xi=float(ss.xi), F_err=float(ss.F_err), F_en=float(ss.F_en), tau=float(ss.tau),
+               in_contact=bool(ss.in_contact))
+    noisy = model == "full" and (float(p.sigma_F) > 0 or float(p.sigma_q) > 0)
+    if noisy and any(k in scenario for k in ("sensor_period", "control_period")):
+        out["note"] = "of the noise-free loop; the run is noisy"
+    return out
 
 
 def base_is_paper(raw) -> bool:
@@ -331,11 +358,18 @@ def sweep_cmd(args, raw, scenario) -> dict:
         res.to_xarray().to_netcdf(tmp, engine="scipy")
         os.replace(tmp, nc)  # atomically, as every other file
         summary["netcdf"] = nc
+    no_twin = int((~res.closed_form["at_rest"]).sum())
+    summary["n_without_steady_twin"] = no_twin
     if largest is None:
-        dev_line = "  largest |xi_ss - closed form|: none to report (no combination settled without diverging)"
+        dev_line = ("  largest |xi_ss - closed form|: none to report (no combination settled without diverging"
+                    + (f"; {no_twin} end where the surface still moves, with no steady state to compare" if no_twin
+                       else "") + ")")
     else:
         at = ", ".join(f"{k}={v:.4g}" for k, v in largest["at"].items())
         dev_line = f"  largest |xi_ss - closed form| over the settled runs = {largest['value']:.3g} m at {at}"
+        if no_twin:
+            dev_line += (f" ({no_twin} combination(s) end where the surface still moves under the tool: no steady "
+                         "state, left out)")
     lines = [f"cfc_jax sweep: {summary['n_combinations']} combinations ({' x '.join(str(len(v)) for v in grid.values())}"
              f" over {', '.join(names)}), {summary['computed']} computed now, {summary['wall_s']:.2f} s, "
              f"dt = {summary['dt']:g} s",

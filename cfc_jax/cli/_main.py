@@ -52,9 +52,9 @@ def run_command(args) -> dict:
         raw["model"] = scenario["model"]
     text = to_toml(scenario)
     if args.print_config:
-        print(text, end="")
+        print(dumps(scenario, indent=2) if args.json else text, end="\n" if args.json else "")
         return {}
-    set_precision(args)
+    set_precision(args, scenario)
     precheck(args, raw, scenario)
     if args.command == "sweep":  # process 0 alone writes --out; its refusal stops every process
         shared(lambda: prepare_out(args.out, text, args.force), "sweep")

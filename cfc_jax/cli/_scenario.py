@@ -3,6 +3,7 @@
 A scenario holds everything a run needs::
 
     model = "reduced"          # or "full"
+    dtype = "float64"          # or "float32" (what --float32 sets)
     t_final = 10.0             # [s]
     dt = 0.001                 # [s], optional
     base = "paper"             # "paper" (section 5.2) or "case_study" (section 5.1)
@@ -45,6 +46,8 @@ from .._integrators import INTEGRATORS
 from .._params import ARRAY_FIELDS, FIELDS, PROFILES, UNITS, Params, case_study_params, paper_params
 
 BASES = {"paper": paper_params, "case_study": case_study_params}
+# what the command computes in (``--float32`` sets "float32")
+DTYPES = ("float64", "float32")
 # "both" runs the two models side by side (simulate only)
 MODEL_CHOICES = (*MODELS, "both")
 
@@ -53,7 +56,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str,
+TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str, "dtype": str,
        # the controller on a board (full model; cfc_jax.simulate's settings of the same names)
        "control_period": float, "sensor_period": float, "delay": int, "seed": int}
 OPTIMIZE = {"gains": list, "w_F": float, "w_xi": float, "w_u": float, "t_start": float, "steps": int,
@@ -155,7 +158,7 @@ def resolve(raw: dict) -> dict:
             raise ScenarioError(f"[{sec}] must be a table (name = value lines under [{sec}]), got {raw[sec]!r}.")
     if "scenarios" in raw.get("optimize", {}) and not isinstance(raw["optimize"]["scenarios"], dict):
         raise ScenarioError(f"[optimize.scenarios] must be a table, got {raw['optimize']['scenarios']!r}.")
-    scenario: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4"}
+    scenario: dict = {"model": "reduced", "t_final": 10.0, "base": "paper", "integrator": "rk4", "dtype": "float64"}
     for k, typ in TOP.items():
         if k in raw:
             v = raw[k]
@@ -176,7 +179,8 @@ def resolve(raw: dict) -> dict:
             elif not isinstance(v, str):
                 raise ScenarioError(f"{k} must be a string, got {v!r}.")
             scenario[k] = v
-    for key, choices in (("model", MODEL_CHOICES), ("base", tuple(BASES)), ("integrator", tuple(INTEGRATORS))):
+    for key, choices in (("model", MODEL_CHOICES), ("base", tuple(BASES)), ("integrator", tuple(INTEGRATORS)),
+                         ("dtype", DTYPES)):
         if scenario[key] not in choices:
             raise ScenarioError(f"{key} must be one of {choices}, got {scenario[key]!r}." + _close(str(scenario[key]), choices))
     params = dict(raw.get("params", {}))

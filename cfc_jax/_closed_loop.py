@@ -29,9 +29,9 @@ from jax.ad_checkpoint import checkpoint_name
 
 from ._arm import TWO_LINK as arm
 from ._arm import Trig
+from ._checks import check_choice
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
-from ._checks import check_choice
 from ._params import Params, k_e_hat
 from ._trajectory import desired_force, desired_tangential
 

@@ -40,9 +40,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import TWO_LINK as arm
+from ._checks import check_choice, seconds
 from ._closed_loop import MODELS
 from ._integrators import INTEGRATORS, amplification
-from ._checks import check_choice, seconds
 from ._params import Params, check_one_set
 from ._trajectory import desired_tangential
 

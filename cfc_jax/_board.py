@@ -219,17 +219,35 @@ def plan(p: Params, model: str, dt: float, t_final: float, board: Board = CONTIN
 
 
 def estimator_matrices(p: Params, period):
-    """``(Phi (2, 2), Gamma (2,))``: the force filter over one sensor period ``period`` [s]
-    with the input held, exact (matrix exponential of the augmented system)."""
-    w, z = p.w_f, p.zeta_f
-    zero = jnp.zeros_like(w)
-    aug = jnp.stack([
-        jnp.stack([zero, 1.0 + zero, zero]),
-        jnp.stack([-w * w, -2.0 * z * w, w * w]),
-        jnp.stack([zero, zero, zero]),
-    ]) * period
-    e = jax.scipy.linalg.expm(aug)
-    return e[:2, :2], e[:2, 2]
+    r"""``(Phi (2, 2), Gamma (2,))``: the force filter over one sensor period ``period`` [s]
+    with the input held, exact and finite for every ``w_f T`` and ``zeta_f``.
+
+    ``A = [[0, 1], [-w^2, -2 zeta w]] = sigma I + N`` with ``sigma = -zeta w`` and ``N^2 =
+    delta^2 I``, ``delta^2 = w^2 (zeta^2 - 1)``, so ``Phi = e^{A T} = c I + s N`` with ``c =
+    e^{sigma T} cosh(delta T)`` and ``s = e^{sigma T} sinh(delta T) / delta`` (``cos``, ``sin``
+    for ``zeta < 1``). Overdamped, both are written with the slow root ``r_1 = -w / (zeta +
+    sqrt(zeta^2 - 1))`` only, ``c = e^{r_1 T} (1 + e^{-2 delta T}) / 2``, ``s = e^{r_1 T} T (1 -
+    e^{-2 delta T}) / (2 delta T)``, so nothing overflows (a matrix exponential by scaling and
+    squaring returns NaN from ``w_f T`` near 100 or ``zeta_f w_f T`` near 1e4 on:
+    ``tests/test_rules.py``). The filter's DC gain is 1, so ``Gamma = (I - Phi) [1, 0]^T``."""
+    w, z, T = p.w_f, p.zeta_f, period
+    d2 = z * z - 1.0  # delta^2 / w^2
+    q = d2 * (w * T) ** 2  # (delta T)^2: c and s / T are entire functions of it
+    near = jnp.abs(q) < 1e-3  # near critical damping: their Taylor series (error < 3e-17)
+    over = (q > 0) & ~near
+    d2_safe = jnp.where(near, 1.0, jnp.abs(d2))  # (double where: finite derivatives in every branch)
+    root = jnp.sqrt(d2_safe)
+    x = w * root * T  # |delta| T
+    e_sig = jnp.exp(-z * w * T)
+    e1 = jnp.exp(-w * T / (z + root))  # e^{r_1 T}
+    c_s_near = (e_sig * (1.0 + q / 2 + q * q / 24 + q**3 / 720), e_sig * (1.0 + q / 6 + q * q / 120 + q**3 / 5040))
+    c_s_over = (0.5 * e1 * (1.0 + jnp.exp(-2.0 * x)), -e1 * jnp.expm1(-2.0 * x) / (2.0 * x))
+    c_s_under = (e_sig * jnp.cos(x), e_sig * jnp.sin(x) / x)
+    c, ratio = (jnp.where(near, a, jnp.where(over, b, u)) for a, b, u in zip(c_s_near, c_s_over, c_s_under))
+    s = T * ratio
+    zw = z * w
+    phi = jnp.stack([jnp.stack([c + s * zw, s]), jnp.stack([-s * w * w, c - s * zw])])
+    return phi, jnp.stack([1.0 - phi[0, 0], -phi[1, 0]])
 
 
 def _measurement_vector(m: Measurement):

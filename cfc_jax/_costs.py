@@ -106,6 +106,15 @@ def aggregate_losses(losses, ok, aggregate: str, alpha: float):
     check_choice("aggregate", aggregate, AGGREGATES)
 
 
+def start_gains(params, gains) -> np.ndarray:
+    """The gains' start values ``(G,)``, refused unless positive: they are optimized as
+    logarithms, and ``log 0 = -inf`` would leave a gain stuck at 0 with a zero gradient."""
+    g0 = np.array([float(getattr(params, g)) for g in gains])
+    if np.any(g0 <= 0):
+        raise InputError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0.tolist()))}.")
+    return g0
+
+
 def check_names(names, what):
     """Refuse a name in ``names`` that is not a ``Params`` array field."""
     for g in names:

@@ -36,7 +36,7 @@ from . import _board, _compile
 from ._board import Board
 from ._checks import InputError, check_choice, real_array, real_number, seconds, whole_number
 from ._closed_loop import MODELS
-from ._costs import AGGREGATES, TrackingCost, check_names, make_loss
+from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, with_fields
 from ._planning import check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint
@@ -476,9 +476,7 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     steps = _check_settings(gains, model, mode, aggregate, steps, cvar_alpha)
     check_unbatched(params, "optimize_gains")
     scenarios = _check_scenarios(params, scenarios, gains)
-    g0 = np.array([float(getattr(params, g)) for g in gains])
-    if np.any(g0 <= 0):
-        raise InputError(f"gains must start positive (optimized in log space), got {dict(zip(gains, g0))}.")
+    g0 = start_gains(params, gains)
     bounds = _check_bounds(bounds, gains)
     board = _board.as_board(board)
     t_final = seconds("t_final", t_final)

@@ -12,9 +12,9 @@ import numpy as np
 import optax
 
 from . import _board, _compile
-from ._checks import InputError, check_choice
+from ._checks import InputError, check_choice, real_array
 from ._closed_loop import MODELS
-from ._costs import check_names, tracking_cost
+from ._costs import check_names, start_gains, tracking_cost
 from ._optimize import auto_mode, checkpoint_for, default_optimizer, forward_value, forward_value_and_grad, strongly_typed
 from ._params import Params
 from ._planning import check_unbatched, plan_steps, resolve_dt, warn_reduced_limits
@@ -115,7 +115,7 @@ def pareto_front(
     check_unbatched(params, "pareto_front")
     dt = resolve_dt(params, model, "rk4", t_final, dt, True)
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
-    r_np = np.asarray(ratios, dtype=float)
+    r_np = real_array("ratios", ratios)
     if r_np.ndim != 1 or r_np.size == 0 or not np.all(np.isfinite(r_np)) or np.any(r_np <= 0):
         raise InputError(f"ratios must be a non-empty 1-D array of positive weights w_xi / w_F, got {ratios!r}.")
     window = tracking_cost(1.0, 1.0, t_start=t_start, t_end=t_end)
@@ -127,7 +127,7 @@ def pareto_front(
     # programs they are arguments): noise is refused, the reduced model's limits are warned of
     _board.plan(params, model, dt, t_final)
     warn_reduced_limits(params, model)
-    g0 = jnp.log(jnp.asarray([float(getattr(params, g)) for g in gains]))
+    g0 = jnp.log(jnp.asarray(start_gains(params, gains)))
     forward = auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
     remat = checkpoint_for(forward, False, model, ratios.shape[0], n_seg * save_every)
     opt, batched, errors = _pareto_programs((gains, model, t_final, dt, save_every, t_start, t_end, remat, forward))

@@ -187,7 +187,8 @@ class Params:
                 if arr.size == 0:
                     raise InputError(f"Params.{name} is an empty array; give a number or a non-empty array.")
                 _check(name, arr)
-                value = jnp.asarray(value, dtype=jnp.result_type(float))
+                with jax.ensure_compile_time_eval():  # a value stays a value inside a caller's jit
+                    value = jnp.asarray(value, dtype=jnp.result_type(float))
             object.__setattr__(self, name, value)
         shapes = {k: np.shape(getattr(self, k)) for k in ARRAY_FIELDS}
         try:

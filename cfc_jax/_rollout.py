@@ -317,13 +317,16 @@ def simulate(
     check_unbatched(params)
     t_final = seconds("t_final", t_final)
     board = _board.as_board(board)
-    dt = resolve_dt(params, model, integrator, t_final, dt, check_stability, _board.asks_for_board(model, board))
-    t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
-    sampling = _board.plan(params, model, dt, t_final, board, key)
-    warn_reduced_limits(params, model)
-    check_memory(rollout_bytes(model, n_seg + 1), "the saved samples", "save fewer samples (save_every)")
-    if model == "full" and all_concrete(params):
-        check_workspace(params, t_final)
+    # the checks on concrete parameters computed as values also under a caller's jit (with the
+    # parameters closed over as constants), where they would otherwise be traced and skipped
+    with jax.ensure_compile_time_eval():
+        dt = resolve_dt(params, model, integrator, t_final, dt, check_stability, _board.asks_for_board(model, board))
+        t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
+        sampling = _board.plan(params, model, dt, t_final, board, key)
+        warn_reduced_limits(params, model)
+        check_memory(rollout_bytes(model, n_seg + 1), "the saved samples", "save fewer samples (save_every)")
+        if model == "full" and all_concrete(params):
+            check_workspace(params, t_final)
     static = None if sampling is None else sampling.static()
     counts = None if sampling is None else sampling.counts()
     return _run(params, dt, key if sampling is not None and sampling.noisy else None, counts, model=model,

@@ -74,6 +74,11 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     check_choice("model", model, MODELS)
     check_one_set(p, "modes", "call it once per set, or max_stable_dts for a sequence of sets", concrete=True)
     t_final = seconds("t_final", t_final)
+    with jax.ensure_compile_time_eval():  # values also under a caller's jit (parameters closed over)
+        return _modes(p, model, t_final, sampled)
+
+
+def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[complex, str]]:
     k_P, k_V, k_e = _np(p.k_P), _np(p.k_V), _np(p.k_e)
     k_FP, k_FV, k_k, k_c = _np(p.k_FP), _np(p.k_FV), _np(p.k_k), _np(p.k_c)
     one_minus_r = _np(p.k_e_error) / (1.0 + _np(p.k_e_error))  # 1 - k_e / k_e_hat
@@ -154,6 +159,7 @@ def max_stable_dt(p: Params, model: str, integrator: str = "rk4", t_final: float
     Needs concrete, unbatched parameters.
     """
     check_choice("integrator", integrator, tuple(INTEGRATORS))
+    check_one_set(p, "max_stable_dt", "call it once per set, or max_stable_dts for a sequence of sets", concrete=True)
     ms = modes(p, model, t_final, sampled)
     (bound,), (worst,) = _limits([ms], integrator)
     return float(bound), ms[int(worst)]

@@ -491,6 +491,15 @@ def sweep(
       metrics only where it holds); ``diverged`` and ``t_diverged``. Metrics of
       diverged runs are NaN.
     """
+    # all on the host, with values: also under a caller's jit (the parameters closed over as
+    # constants), the checks and the closed forms compute as they do outside it
+    with jax.ensure_compile_time_eval():
+        return _sweep(params, grid, model, t_final, dt, chunk_size, devices, out, integrator, n_save, progress,
+                      check_stability, force, board, key)
+
+
+def _sweep(params, grid, model, t_final, dt, chunk_size, devices, out, integrator, n_save, progress, check_stability,
+           force, board, key) -> SweepResult:
     plan = plan_everywhere(params, grid, out, model=model, t_final=t_final, dt=dt, chunk_size=chunk_size,
                            devices=devices, integrator=integrator, n_save=n_save, check_stability=check_stability,
                            board=board, key=key)

@@ -109,7 +109,7 @@ def whole_number(name: str, value, minimum: int = 0, integral_floats: bool = Fal
     """``value`` as an ``int >= minimum``; booleans are refused. ``integral_floats``: a float
     with an integral value (``5.0``) is taken too."""
     ok = not isinstance(value, bool) and isinstance(value, (int, np.integer))
-    if not ok and integral_floats and not isinstance(value, bool):
+    if not ok and integral_floats and isinstance(value, (float, np.floating)):
         try:
             ok = float(value).is_integer()
         except (TypeError, ValueError, OverflowError):

@@ -479,6 +479,9 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     g0 = start_gains(params, gains)
     bounds = _check_bounds(bounds, gains)
     board = _board.as_board(board)
+    cvar_alpha = real_number("cvar_alpha", cvar_alpha)
+    if not 0 < cvar_alpha <= 1:
+        raise InputError(f"cvar_alpha must be in (0, 1] (the share of worst scenarios averaged), got {cvar_alpha!r}.")
     t_final = seconds("t_final", t_final)
     dt = resolve_dt(params, model, "rk4", t_final, dt, False, _board.asks_for_board(model, board))
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)

@@ -110,7 +110,7 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
     singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
     by ``|sin(q2 - q1)| >= min_sin``.
     """
-    ts = np.linspace(0.0, t_final, 257)
+    ts = np.linspace(0.0, seconds("t_final", t_final), 257)
     x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
     deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
     l1, l2 = float(p.l1), float(p.l2)

@@ -34,13 +34,14 @@ from ._metrics import METRIC_UNITS, rollout_metrics, settled
 from ._optimize import OptimizePlan, OptimizeResult, adam_optimizer, default_optimizer, optimize_gains, plan_optimize
 from ._params import FIELDS, PROFILES, UNITS, Params, case_study_params, k_e_hat, paper_params, xi_0
 from ._pareto import ParetoFront, pareto_front
-from ._planning import CHECKPOINTS, DEFAULT_DT, check_workspace, reverse_checkpoint
+from ._planning import CHECKPOINTS, DEFAULT_DT, reverse_checkpoint
 from ._processes import ProcessLost, ProcessStopped, start_processes
 from ._rollout import Rollout, simulate
 from ._sincos import sincos
 from ._stability import max_stable_dt, max_stable_dts, modes
 from ._sweep import SweepPlan, SweepResult, plan_sweep, sweep
 from ._trajectory import desired_tangential
+from ._workspace import check_workspace
 
 __version__ = package_version()
 

@@ -39,6 +39,11 @@ def real_dtype(name: str, value) -> None:
     refused, never cast (NumPy would drop an imaginary part with only a warning)."""
     if value is None or isinstance(value, (bool, np.bool_, str, bytes, complex, np.complexfloating)):
         raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
+    if isinstance(value, (list, tuple)):  # NumPy would turn [1.0, True] into [1.0, 1.0]
+        for v in value:
+            if type(v) not in (float, int):  # the common case, ~30 ns an element
+                real_dtype(name, v)
+        return
     dtype = getattr(value, "dtype", None)
     if dtype is None:
         try:
@@ -54,18 +59,19 @@ def real_dtype(name: str, value) -> None:
 
 
 def reals(*names: str):
-    """Decorate a function so that its arguments ``names`` (where given and not ``None``) pass
-    ``real_dtype`` before it runs, under tracing too; the wrapped function keeps its name,
-    docstring and signature."""
+    """Decorate a function so that its arguments ``names`` (where given) pass ``real_dtype``
+    before it runs, under tracing too; ``None`` passes where it is the argument's default. The
+    wrapped function keeps its name, docstring and signature."""
 
     def wrap(fn):
         sig = inspect.signature(fn)
+        none_ok = {n for n in names if sig.parameters[n].default is None}
 
         @functools.wraps(fn)
         def checked(*args, **kwargs):
             given = sig.bind(*args, **kwargs).arguments
             for name in names:
-                if given.get(name) is not None:
+                if name in given and not (given[name] is None and name in none_ok):
                     real_dtype(name, given[name])
             return fn(*args, **kwargs)
 

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from ._arm import TWO_LINK as arm
-from ._checks import check_choice, reals, seconds
+from ._checks import check_choice, real_dtype, reals, seconds, whole_number
 from ._environment import surface_and_slope
 from ._params import Params, xi_0
 from ._trajectory import desired_tangential
@@ -105,8 +105,6 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
     return xi_0(p) * (p.k_FP * p.k_e + p.k_k) - p.k_k * h + p.k_FP * p.F_end * _mismatch(p) + F_bias
 
 
-@reals("c_tau_d", "c_n")
-@functools.partial(jax.jit, static_argnames="iterations")
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
     desired position) and height ``c_n`` [m].
@@ -120,6 +118,13 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
     arm mismatch.
     """
+    real_dtype("c_tau_d", c_tau_d)
+    real_dtype("c_n", c_n)
+    return _rest_bias(p, c_tau_d, c_n, whole_number("iterations", iterations, minimum=0))
+
+
+@functools.partial(jax.jit, static_argnames="iterations")
+def _rest_bias(p: Params, c_tau_d, c_n, iterations: int):
     c_tau = c_tau_d
     for _ in range(iterations + 1):
         q1, q2 = arm.inverse_kinematics(p, c_tau, c_n)

@@ -29,7 +29,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from ._arm import TWO_LINK as arm
 from ._arm import Trig
-from ._checks import check_choice
+from ._checks import check_choice, reals
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params, k_e_hat
@@ -51,6 +51,7 @@ class FullState(NamedTuple):
     F_f_dot: object  # () its rate [N/s]: the estimate of F_en'
 
 
+@reals("F_d", "F_d_dot", "F_en", "chi", "s_dot", "c_n")
 def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
     r"""``c_n'`` [m/s] from the constraint ``U_n = U_v`` (eq 45), the reduced model.
 

@@ -29,8 +29,10 @@ import shlex
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._checks import whole_number
+from ._checks import InputError, check_choice, whole_number
+from ._closed_loop import MODELS
 
 VECTOR_WIDTH = {"xla_cpu_prefer_vector_width": 512}
 LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
@@ -39,6 +41,8 @@ LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 # CFC_JAX_XLA_DEFAULTS=1: compile everything with XLA's defaults (an opt-out; the choice rests
 # on measurements of one Intel machine)
 OPT_OUT = "CFC_JAX_XLA_DEFAULTS"
+# the platforms compiler_options takes (jax.default_backend() names, and their synonyms)
+PLATFORMS = ("cpu", "gpu", "cuda", "rocm", "tpu")
 
 
 # XLA's CPU backend turns a while loop that accesses fewer bytes than this (its cost analysis)
@@ -182,6 +186,17 @@ def compiler_options(model: str | None = None, dtype=None, platform: str | None 
 
     Example: ``jax.jit(jax.vmap(run), compiler_options=cfc_jax.compiler_options())``.
     """
+    if model is not None:
+        check_choice("model", model, tuple(MODELS))
+    if dtype is not None:
+        try:
+            ok = np.dtype(dtype) in (np.float32, np.float64)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise InputError(f"dtype must be float32, float64 or None, got {dtype!r}.")
+    if platform is not None:
+        check_choice("platform", platform, PLATFORMS)
     if os.environ.get(OPT_OUT) == "1":
         return {}
     opts = {}

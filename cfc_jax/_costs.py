@@ -42,8 +42,8 @@ class TrackingCost:
                 if v.shape != () or not np.isfinite(v) or v < 0:
                     raise InputError(f"tracking_cost: {name} must be a finite number >= 0, got {w!r}.")
         for name, t in (("t_start", t_start), ("t_end", t_end)):
-            if t is not None and not (isinstance(t, (int, float, np.integer, np.floating)) and not isinstance(t, bool)
-                                      and math.isfinite(t)):
+            if (t is not None or name == "t_start") and not (
+                    isinstance(t, (int, float, np.integer, np.floating)) and not isinstance(t, bool) and math.isfinite(t)):
                 raise InputError(f"tracking_cost: {name} must be a finite number of seconds, got {t!r}.")
         if t_end is not None and t_end < t_start:
             raise InputError(f"tracking_cost: t_end={t_end} s is before t_start={t_start} s.")

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import reals
 from ._params import Params
 
 
@@ -25,6 +26,7 @@ def _smooth_relu(z, w):
     return w * jax.nn.softplus(z / w)
 
 
+@reals("x")
 def surface(p: Params, x):
     r"""Height of the real surface ``s(x)`` [m] at path position ``x = c_tau`` [m].
 
@@ -80,6 +82,7 @@ def _branch(eps, smooth, exact):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), s, x)
 
 
+@reals("d")
 def contact(p: Params, d):
     r"""Normal force and contact indicator for the penetration ``d = c_n - s`` [m].
 

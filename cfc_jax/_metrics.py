@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _closed_loop, _compile
-from ._checks import InputError, check_choice
+from ._checks import InputError, check_choice, real_dtype, real_number, whole_number
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._params import Params
@@ -238,6 +238,8 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
     check_choice("model", model, tuple(_closed_loop.MODELS))
     check_choice("integrator", integrator, tuple(INTEGRATORS))
+    real_dtype("dt", dt)
+    n_seg, save_every = whole_number("n_seg", n_seg, 1), whole_number("save_every", save_every, 1)
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
                                                  save_every=save_every, sampling=sampling, counts=counts, key=key)
     xi_end = xi[-1]
@@ -298,6 +300,10 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
 
     Returns ``{"settled", "reason", "t_window", "F_en_range", "xi_range"}`` (plain Python).
     """
+    window, rtol = real_number("window", window), real_number("rtol", rtol)
+    if not (0 < window <= 1 and rtol > 0 and np.isfinite(rtol)):
+        raise InputError(f"settled: window must be in (0, 1] (a share of the run) and rtol a finite number > 0, "
+                         f"got window={window!r}, rtol={rtol!r}.")
     t = np.asarray(rollout.t)
     if t.ndim != 1:
         raise InputError(f"settled takes one run (t of shape (T,)), got t of shape {t.shape}; index the batch first.")

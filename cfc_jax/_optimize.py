@@ -39,9 +39,10 @@ from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, with_fields
-from ._planning import check_unbatched, check_workspace, plan_steps, resolve_dt, reverse_checkpoint
+from ._planning import check_unbatched, plan_steps, resolve_dt, reverse_checkpoint
 from ._rollout import Rollout
 from ._stability import max_stable_dts
+from ._workspace import check_workspace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +89,9 @@ def default_optimizer() -> optax.GradientTransformationExtraArgs:
 def adam_optimizer(steps: int, learning_rate: float = 0.1) -> optax.GradientTransformationExtraArgs:
     """Adam on the log-gains with a cosine-decayed step and NaN updates zeroed: for losses
     too rough for a line search (exact contact switches, many scenarios switching)."""
+    steps = whole_number("steps", steps, 1)
+    if not (real_number("learning_rate", learning_rate) > 0 and math.isfinite(learning_rate)):
+        raise InputError(f"learning_rate must be a finite number > 0, got {learning_rate!r}.")
     schedule = optax.cosine_decay_schedule(learning_rate, max(1, steps), alpha=0.01)
     return optax.chain(optax.zero_nans(), optax.adam(schedule))
 
@@ -417,8 +421,8 @@ def _check_settings(gains: tuple, model, mode, aggregate, steps, cvar_alpha) -> 
     check_choice("mode", mode, ("auto", "reverse", "forward"))
     check_choice("aggregate", aggregate, AGGREGATES)
     steps = whole_number("steps", steps, 0)
-    if not (0 < float(cvar_alpha) <= 1):
-        raise InputError(f"cvar_alpha must be in (0, 1], got {cvar_alpha!r}.")
+    if not (0 < real_number("cvar_alpha", cvar_alpha) <= 1):
+        raise InputError(f"cvar_alpha must be in (0, 1] (the share of worst scenarios averaged), got {cvar_alpha!r}.")
     return steps
 
 
@@ -455,7 +459,11 @@ def _scenario_table(params: Params, scenarios: dict, keys, model, dt, t_final, b
 def _check_checkpoint_path(checkpoint) -> str | None:
     if checkpoint is None:
         return None
+    if not isinstance(checkpoint, (str, os.PathLike)) or not os.fspath(checkpoint):
+        raise InputError(f"checkpoint must be a file path (a str or os.PathLike) or None, got {checkpoint!r}.")
     checkpoint = os.fspath(checkpoint)
+    if os.path.lexists(checkpoint) and not os.path.exists(checkpoint):
+        raise InputError(f"checkpoint={checkpoint!r} is a symbolic link to nothing (dangling, or a loop of links).")
     folder = os.path.dirname(os.path.abspath(checkpoint))
     if os.path.isdir(checkpoint):
         raise InputError(f"checkpoint={checkpoint!r} is a folder; give a file path such as {checkpoint}/ck.npz.")
@@ -479,9 +487,6 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     g0 = start_gains(params, gains)
     bounds = _check_bounds(bounds, gains)
     board = _board.as_board(board)
-    cvar_alpha = real_number("cvar_alpha", cvar_alpha)
-    if not 0 < cvar_alpha <= 1:
-        raise InputError(f"cvar_alpha must be in (0, 1] (the share of worst scenarios averaged), got {cvar_alpha!r}.")
     t_final = seconds("t_final", t_final)
     dt = resolve_dt(params, model, "rk4", t_final, dt, False, _board.asks_for_board(model, board))
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)

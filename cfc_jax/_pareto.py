@@ -12,7 +12,7 @@ import numpy as np
 import optax
 
 from . import _board, _compile
-from ._checks import InputError, check_choice, real_array
+from ._checks import InputError, check_choice, real_array, whole_number
 from ._closed_loop import MODELS
 from ._costs import check_names, start_gains, tracking_cost
 from ._optimize import auto_mode, checkpoint_for, default_optimizer, forward_value, forward_value_and_grad, strongly_typed
@@ -113,6 +113,7 @@ def pareto_front(
     check_names(gains, "gains")
     check_choice("model", model, MODELS)
     check_unbatched(params, "pareto_front")
+    steps = whole_number("steps", steps, 0)
     dt = resolve_dt(params, model, "rk4", t_final, dt, True)
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
     r_np = real_array("ratios", ratios)
@@ -135,7 +136,7 @@ def pareto_front(
     state = strongly_typed(jax.vmap(opt.init)(x))
     t0 = time.perf_counter()
     hist = []
-    for _ in range(int(steps)):
+    for _ in range(steps):
         x, state, val = batched(x, state, ratios, params)
         hist.append(np.asarray(val))
     F, X = errors(x, params)

@@ -16,11 +16,9 @@ import numpy as np
 
 from . import _closed_loop
 from ._checks import InputError, check_choice, is_concrete, mem_available, seconds, whole_number
-from ._environment import surface
 from ._io import CfcWarning
 from ._params import ARRAY_FIELDS, Params, check_one_set
 from ._stability import max_stable_dt
-from ._trajectory import desired_tangential
 
 DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
 # What reverse mode stores of a rollout (``simulate``'s ``checkpoint``): one state per saved
@@ -96,46 +94,6 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
     return dt
 
 
-@jax.jit
-def _path_and_surface(p: Params, ts):
-    x = desired_tangential(p, ts)[0]
-    return x, surface(p, x)
-
-
-def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
-    """Refuse a desired path the two-link arm cannot follow (concrete parameters only).
-
-    The path of eq (77) over ``[0, t_final]`` at the nominal surface and at the deepest
-    point the tool is pressed to must lie inside the reachable annulus, away from the
-    singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
-    by ``|sin(q2 - q1)| >= min_sin``.
-    """
-    ts = np.linspace(0.0, seconds("t_final", t_final), 257)
-    x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
-    deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
-    l1, l2 = float(p.l1), float(p.l2)
-    for y in (0.0, deep):
-        r = np.hypot(x, y)
-        # law of cosines: cos(q2 - q1) = (r^2 - l1^2 - l2^2) / (2 l1 l2)
-        c = (r**2 - l1**2 - l2**2) / (2 * l1 * l2)
-        out = np.abs(c) >= 1.0
-        if out.any():
-            i = int(np.argmax(out))
-            raise InputError(
-                f"the desired path leaves the arm's workspace: at t = {ts[i]:.3g} s it asks for (c_tau, c_n) = "
-                f"({x[i]:.4g}, {y:.3g}) m, {r[i]:.4g} m from the base; the arm reaches {abs(l1 - l2):.4g} to "
-                f"{l1 + l2:.4g} m (check c0, v_max, t_c1..t_c4, l1, l2)."
-            )
-        s = np.sqrt(np.maximum(0.0, 1.0 - c**2))
-        if s.min() < min_sin:
-            i = int(np.argmin(s))
-            raise InputError(
-                f"the desired path passes through a singular configuration: at t = {ts[i]:.3g} s, (c_tau, c_n) = "
-                f"({x[i]:.4g}, {y:.3g}) m puts the arm {'stretched' if c[i] > 0 else 'folded'} "
-                f"(|sin(q2 - q1)| = {s[i]:.2g} < {min_sin:g}), where the Jacobian cannot be inverted."
-            )
-
-
 # ``reverse_checkpoint`` stores one state per step up to this much memory
 STEPS_BUDGET = 2**30
 
@@ -181,7 +139,7 @@ def checkpoint_mode(checkpoint) -> str:
     if isinstance(checkpoint, (bool, np.bool_)):
         return "segments" if checkpoint else "none"
     if not isinstance(checkpoint, str):
-        raise TypeError(f"checkpoint must be True, False or one of {CHECKPOINTS}, got {checkpoint!r}.")
+        raise InputError(f"checkpoint must be True, False or one of {CHECKPOINTS}, got {checkpoint!r}.")
     check_choice("checkpoint", checkpoint, CHECKPOINTS)
     return checkpoint
 

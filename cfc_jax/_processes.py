@@ -25,6 +25,7 @@ of the same command (with any number of processes) computes only the missing chu
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import socket
@@ -114,20 +115,27 @@ def _gather(block: np.ndarray, broadcast: bool = False) -> np.ndarray:
     """``(n_proc, *block.shape)``: every process's ``block``, stacked by process index; or,
     with ``broadcast``, process 0's ``block`` (a sum with the others' zeros: exact for the
     integers moved here, and one copy of the memory, not ``n_proc``)."""
-    # gloo announces its first connection on stdout; stdout is the CLI's summary (--json)
-    sys.stdout.flush()
-    saved = os.dup(1)
     try:
-        os.dup2(2, 1)
-        if broadcast:
-            # (the sum may widen the integers under x64: the values are the source's)
-            return np.asarray(multihost_utils.broadcast_one_to_all(block)).astype(block.dtype)
-        return np.asarray(multihost_utils.process_allgather(block, tiled=False))
+        with _stdout_to_stderr():
+            if broadcast:
+                # (the sum may widen the integers under x64: the values are the source's)
+                return np.asarray(multihost_utils.broadcast_one_to_all(block)).astype(block.dtype)
+            return np.asarray(multihost_utils.process_allgather(block, tiled=False))
     except Exception as e:  # gloo reports a lost peer as an XlaRuntimeError / ValueError
         raise ProcessLost(
             f"a process of this multi-process sweep stopped ({type(e).__name__}: {str(e).splitlines()[0][:200]}). "
             "The chunks finished so far are in the store; rerun the same command on every process (or in "
             "one) to compute the rest.") from None
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    # gloo announces its first connection on stdout; stdout is the CLI's summary (--json)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
     finally:
         os.dup2(saved, 1)
         os.close(saved)
@@ -157,10 +165,32 @@ def agree(text: str, what: str) -> None:
                          "CFC_JAX_LOOP_KERNELS). Give every process the same command and environment.")
 
 
+def _gather_one_device_each(block: np.ndarray) -> np.ndarray:
+    """``(n_proc, *block.shape)`` like ``_gather``, moved through the first device of each
+    process only: ``process_allgather`` lays its mesh out as ``(processes, local devices)``,
+    which cannot be built (a reshape error) when the processes have different numbers of
+    devices, the one thing this gather is for."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    n, me = jax.process_count(), jax.process_index()
+    firsts = [min((d for d in jax.devices() if d.process_index == i), key=lambda d: d.id) for i in range(n)]
+    mesh = Mesh(np.array(firsts), ("process",))
+    mine = jax.device_put(block[None], firsts[me])
+    stacked = jax.make_array_from_single_device_arrays((n, *block.shape), NamedSharding(mesh, PartitionSpec("process")),
+                                                       [mine])
+    everywhere = jax.jit(lambda x: x, out_shardings=NamedSharding(mesh, PartitionSpec()))(stacked)
+    return np.asarray(everywhere.addressable_data(0))
+
+
 def agree_devices() -> None:
     """Refuse (on every process alike) when the processes have different numbers of local
     devices: the chunks are split over the devices, so the processes' blocks would not match."""
-    counts = _gather(np.array([len(jax.local_devices())], dtype=np.uint32))[:, 0].tolist()
+    try:
+        with _stdout_to_stderr():
+            counts = _gather_one_device_each(np.array([len(jax.local_devices())], dtype=np.uint32))[:, 0].tolist()
+    except Exception as e:
+        raise ProcessLost(f"a process of this multi-process sweep stopped ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:200]}).") from None
     if len(set(counts)) > 1:
         each = ", ".join(f"process {i}: {c}" for i, c in enumerate(counts))
         raise InputError(f"the processes have different numbers of devices ({each}); give every process the same "

@@ -26,13 +26,13 @@ from ._planning import (
     CHECKPOINTS,
     all_concrete,
     check_unbatched,
-    check_workspace,
     checkpoint_mode,
     plan_steps,
     resolve_dt,
     rollout_bytes,
     warn_reduced_limits,
 )
+from ._workspace import check_workspace
 
 # A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
 DIVERGENCE_LIMIT = 1e8

@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import real_dtype
+
 # float64: fdlibm's pi/2 split into 33 + 33 + 53 bits (s_sin.c / e_rem_pio2.c).
 _PIO2_1 = 1.57079632673412561417e00  # 0x3FF921FB 54400000
 _PIO2_2 = 6.07710050630396597660e-11  # 0x3DD0B461 1A600000
@@ -171,19 +173,24 @@ def _sincos_impl(x):
     return quadrant(*reduced_kernels(x))
 
 
-@jax.custom_jvp
 def sincos(x):
     """``(sin x, cos x)`` elementwise, from one argument reduction (float32 or float64).
 
     Same dtype and shape as ``x``. At most 2 ulp from NumPy for ``|x| <= 1e3`` (see the
     module docstring for the range beyond). Derivatives exact: ``d sin = cos dx``,
-    ``d cos = -sin dx``.
+    ``d cos = -sin dx``. Complex, boolean and string values are refused (``InputError``).
     """
+    real_dtype("x", x)
+    return _sincos(x)
+
+
+@jax.custom_jvp
+def _sincos(x):
     return _sincos_impl(x)
 
 
-@sincos.defjvp
+@_sincos.defjvp
 def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
+    s, c = _sincos(x)
     return (s, c), (c * dx, -s * dx)

@@ -45,6 +45,7 @@ from ._closed_loop import MODELS
 from ._integrators import INTEGRATORS, amplification
 from ._params import Params, check_one_set
 from ._trajectory import desired_tangential
+from ._workspace import check_workspace
 
 
 @jax.jit
@@ -70,11 +71,15 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     """Eigenvalues [1/s] of the linearized closed loop, each with a label (``sampled``: of
     the plant between control instants, which is what bounds the integration step).
 
-    ``model``: one of ``MODELS``; ``p``: one concrete parameter set (NumPy computes the roots)."""
+    ``model``: one of ``MODELS``; ``p``: one concrete parameter set (NumPy computes the roots).
+    The full model's path must stay in the arm's workspace (``check_workspace``): the arm's
+    inertia along it decides its modes."""
     check_choice("model", model, MODELS)
     check_one_set(p, "modes", "call it once per set, or max_stable_dts for a sequence of sets", concrete=True)
     t_final = seconds("t_final", t_final)
     with jax.ensure_compile_time_eval():  # values also under a caller's jit (parameters closed over)
+        if model == "full":
+            check_workspace(p, t_final)
         return _modes(p, model, t_final, sampled)
 
 

@@ -32,8 +32,9 @@ from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
 from ._metrics import BOOL_METRICS, METRIC_UNITS, rollout_metrics
 from ._params import ARRAY_FIELDS, UNITS, Params, check_values, from_leaves, suggest
-from ._planning import MAX_STEPS, auto_dt, check_workspace, plan_steps
+from ._planning import MAX_STEPS, auto_dt, plan_steps
 from ._stability import max_stable_dts
+from ._workspace import check_workspace
 
 # Work a sweep may take before it is refused: sample-steps (about a day at the
 # reduced model's ~1e8 sample-steps/s on two cores; the full model is ~10x slower).

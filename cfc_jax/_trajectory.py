@@ -15,9 +15,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._checks import reals
 from ._params import Params
 
 
+@reals("t")
 def desired_tangential(p: Params, t):
     """``(c_tau_d [m], c_tau_d' [m/s], c_tau_d'' [m/s^2])`` at time ``t`` [s] (eq 77)."""
     pos = vel = acc = 0.0

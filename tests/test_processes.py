@@ -127,6 +127,7 @@ def test_cli_two_processes_killed_then_finished_by_rerun(tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, said", [
     (["--grid", "h=0,0.001"], ["the processes do not run the same sweep"] * 2),
+    (["--devices", "2"], ["the processes have different numbers of devices (process 0: 1, process 1: 2)"] * 2),
     (["--chunk-size", "0"], ["process 1 of this multi-process sweep stopped: InputError: chunk_size must be a whole "
                              "number >= 1", "chunk_size must be a whole number >= 1"]),
 ])

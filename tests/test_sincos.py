@@ -71,7 +71,7 @@ def test_special_values():
     # integers are taken as floats; complex arguments are refused rather than truncated
     si, ci = cfc_jax.sincos(jnp.arange(3))
     np.testing.assert_allclose(np.asarray(si), np.sin(np.arange(3.0)), rtol=1e-15)
-    with pytest.raises(TypeError, match="real arguments"):
+    with pytest.raises(cfc_jax.InputError, match="x must be a real number"):
         cfc_jax.sincos(jnp.array([1.0 + 1.0j]))
 
 

@@ -23,10 +23,11 @@ from .._costs import tracking_cost
 from .._io import atomic_write, check_folder, code_version, package_version, version_text
 from .._metrics import settled
 from .._optimize import check_start, optimize_gains, plan_optimize
-from .._planning import check_workspace, plan_steps, resolve_dt, rollout_bytes
+from .._planning import plan_steps, resolve_dt, rollout_bytes
 from .._processes import coordinator_address, start_processes
 from .._rollout import simulate
 from .._sweep import plan_everywhere, sweep
+from .._workspace import check_workspace
 from .._xarray import INSTALL
 from ._parser import UsageError
 from ._scenario import apply_set, board_settings, build_params, load_toml, resolve
@@ -395,6 +396,9 @@ def _optimize_settings(scenario) -> dict:
     key = settings.pop("key", None)
     if key is not None:
         settings["keys"] = jax.random.split(key, int(o.get("n_keys", 4)))
+    elif "n_keys" in o:
+        raise InputError(f"optimize.n_keys = {o['n_keys']} averages the cost over noise keys, and this scenario draws "
+                         "no noise: give model = 'full', sensor_period and sigma_F or sigma_q > 0, or leave n_keys out.")
     return dict(params=build_params(scenario), cost=cost, gains=tuple(o.get("gains", ["k_k", "k_c"])), model=scenario["model"],
                 scenarios=scenarios, steps=int(o.get("steps", 15)), t_final=scenario["t_final"], dt=scenario.get("dt", "auto"),
                 aggregate=o.get("aggregate", "mean"), **settings)

@@ -1,0 +1,57 @@
+"""The arm's reach along the desired path: where the two-link arm cannot follow the path of
+eq (77), a run of the full model (and its linearization) would compute an impossible arm."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import InputError, real_number, seconds
+from ._environment import surface
+from ._params import Params
+from ._trajectory import desired_tangential
+
+
+@jax.jit
+def _path_and_surface(p: Params, ts):
+    x = desired_tangential(p, ts)[0]
+    return x, surface(p, x)
+
+
+def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
+    """Refuse a desired path the two-link arm cannot follow (concrete parameters only).
+
+    The path of eq (77) over ``[0, t_final]`` at the nominal surface and at the deepest
+    point the tool is pressed to must lie inside the reachable annulus, away from the
+    singular configurations (stretched or folded arm, ``det J = l1 l2 sin(q2 - q1) = 0``)
+    by ``|sin(q2 - q1)| >= min_sin``.
+    """
+    min_sin = real_number("min_sin", min_sin)
+    if not 0 <= min_sin < 1:
+        raise InputError(f"min_sin must be in [0, 1) (|sin(q2 - q1)| of the most folded or stretched arm allowed), "
+                         f"got {min_sin!r}.")
+    ts = np.linspace(0.0, seconds("t_final", t_final), 257)
+    x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
+    deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
+    l1, l2 = float(p.l1), float(p.l2)
+    for y in (0.0, deep):
+        r = np.hypot(x, y)
+        # law of cosines: cos(q2 - q1) = (r^2 - l1^2 - l2^2) / (2 l1 l2)
+        c = (r**2 - l1**2 - l2**2) / (2 * l1 * l2)
+        out = np.abs(c) >= 1.0
+        if out.any():
+            i = int(np.argmax(out))
+            raise InputError(
+                f"the desired path leaves the arm's workspace: at t = {ts[i]:.3g} s it asks for (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m, {r[i]:.4g} m from the base; the arm reaches {abs(l1 - l2):.4g} to "
+                f"{l1 + l2:.4g} m (check c0, v_max, t_c1..t_c4, l1, l2)."
+            )
+        s = np.sqrt(np.maximum(0.0, 1.0 - c**2))
+        if s.min() < min_sin:
+            i = int(np.argmin(s))
+            raise InputError(
+                f"the desired path passes through a singular configuration: at t = {ts[i]:.3g} s, (c_tau, c_n) = "
+                f"({x[i]:.4g}, {y:.3g}) m puts the arm {'stretched' if c[i] > 0 else 'folded'} "
+                f"(|sin(q2 - q1)| = {s[i]:.2g} < {min_sin:g}), where the Jacobian cannot be inverted."
+            )

@@ -227,9 +227,11 @@ def estimator_matrices(p: Params, period):
     e^{sigma T} cosh(delta T)`` and ``s = e^{sigma T} sinh(delta T) / delta`` (``cos``, ``sin``
     for ``zeta < 1``). Overdamped, both are written with the slow root ``r_1 = -w / (zeta +
     sqrt(zeta^2 - 1))`` only, ``c = e^{r_1 T} (1 + e^{-2 delta T}) / 2``, ``s = e^{r_1 T} T (1 -
-    e^{-2 delta T}) / (2 delta T)``, so nothing overflows (a matrix exponential by scaling and
-    squaring returns NaN from ``w_f T`` near 100 or ``zeta_f w_f T`` near 1e4 on:
-    ``tests/test_rules.py``). The filter's DC gain is 1, so ``Gamma = (I - Phi) [1, 0]^T``."""
+    e^{-2 delta T}) / (2 delta T)``, so nothing overflows (``jax.scipy.linalg.expm``, scaling and
+    squaring, returns NaN at ``w_f T = 100``, jax 0.10.2). The filter's DC gain is 1, so ``Gamma =
+    (I - Phi) [1, 0]^T``. Checked against SciPy's ``expm`` where that is accurate, as a semigroup
+    and by central differences over ``w_f T`` in [1e-8, 1e4], ``zeta_f`` in [1e-3, 1e4]
+    (``tests/test_rules.py``)."""
     w, z, T = p.w_f, p.zeta_f, period
     d2 = z * z - 1.0  # delta^2 / w^2
     q = d2 * (w * T) ** 2  # (delta T)^2: c and s / T are entire functions of it

@@ -220,3 +220,176 @@ def test_rule7_print_config_json_prints_json(cli, capsys):
     assert main(["simulate", "--set", "k_c=80", "--set", "control_period=1e-3", "--print-config", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["params"]["k_c"] == 80 and printed["control_period"] == 1e-3 and printed["dtype"] == "float64"
+
+
+# ------------------------------------------------------------------ rule 3
+
+def test_rule3_the_full_models_twins_hold_every_mismatch_that_was_simulated():
+    """A sweep over the payload, the arm model's error and the stiffness estimate's error: each
+    run's end state equals its twin (the arm errors' residual force and the mismatch
+    included), in the sweep's twins and in ``cfc_jax.twin``. Without the residual force the
+    twin of a 0.5 kg payload would be off by 0.2 N (measured here: 0.196 N)."""
+    p = cfc_jax.paper_params()
+    grid = {"payload": [0.0, 0.5], "arm_error": [0.0, 0.1], "k_e_error": [0.0, 0.2]}
+    res = cfc_jax.sweep(p, grid, model="full", t_final=2.0, n_save=20, progress=False)
+    assert np.all(res.closed_form["at_rest"])
+    for k, tol in (("xi_ss", 1e-7), ("F_err_ss", 1e-4)):
+        np.testing.assert_allclose(res.metrics[k], res.closed_form[k], rtol=0, atol=tol)
+    # the same twins, one by one
+    for idx in np.ndindex(2, 2, 2):
+        q = p.replace(**{k: v[i] for (k, v), i in zip(grid.items(), idx)})
+        tw = cfc_jax.twin(q, "full", 2.0)
+        assert float(tw.steady.F_err) == pytest.approx(res.closed_form["F_err_ss"][idx], rel=1e-12, abs=1e-15)
+        assert (float(tw.F_bias) != 0.0) == (q.payload != 0 or q.arm_error != 0)
+    moved = res.closed_form["F_err_ss"][1, 0, 0] - float(cfc_jax.steady_state(p.replace(payload=0.5)).F_err)
+    assert abs(moved) > 0.1
+
+
+@pytest.mark.parametrize("profile", cfc_jax.PROFILES)
+@pytest.mark.parametrize("t_final", [5.0, 10.0])
+def test_rule3_a_twin_for_every_profile_where_the_run_ends_at_rest_and_none_where_it_cannot(profile, t_final):
+    """At 5 s the tool is half way along its path (over the ramp's slope, over the sine's
+    waves, in the cavity, past the step), at 10 s it has stopped beyond the defect. Where the
+    surface under the tool is still, the run's end equals the twin at the surface under it;
+    where it moves, the twin says it is not at rest."""
+    q = cfc_jax.case_study_params(profile=profile)
+    tw = cfc_jax.twin(q, "reduced", t_final)
+    x_end = float(cfc_jax.desired_tangential(q, t_final)[0])
+    assert float(tw.h_end) == pytest.approx(float(cfc_jax.surface(q, x_end)), abs=1e-15)
+    moving = profile in ("ramp", "sine") and t_final == 5.0
+    assert bool(tw.at_rest) is not moving
+    if not moving:
+        r = cfc_jax.simulate(q, t_final=t_final)
+        assert float(r.xi[-1]) == pytest.approx(float(tw.steady.xi), rel=1e-6, abs=1e-12)
+        assert float(r.F_err[-1]) == pytest.approx(float(tw.steady.F_err), rel=1e-6, abs=1e-9)
+
+
+def test_rule3_the_command_line_shows_the_twin_of_what_ran_or_says_there_is_none(cli, capsys, tmp_path):
+    from cfc_jax.cli import main
+
+    args = ["--set", "payload=0.5", "--set", "arm_error=0.1", "--set", "t_final=2", "--quiet", "--json"]
+    capsys.readouterr()
+    assert main(["simulate", "--model", "full", *args, "--out", str(tmp_path / "a")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    tw = cfc_jax.twin(cfc_jax.paper_params(payload=0.5, arm_error=0.1), "full", 2.0)
+    shown = summary["closed_form"]["full"]
+    assert shown["F_err"] == pytest.approx(float(tw.steady.F_err), rel=1e-12)
+    assert shown["F_bias"] == pytest.approx(float(tw.F_bias), rel=1e-12) and shown["at_rest"]
+    assert abs(summary["full"]["end_steady"]["F_err"] - shown["F_err"]) < 1e-4
+    # the ramp's slope under the tool at the end: no steady twin, and the text says so
+    assert main(["simulate", "--model", "reduced", "--set", "profile=ramp", "--set", "t_final=5", "--quiet",
+                 "--out", str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if "closed form" in ln.lower() or "twin" in ln.lower())
+    assert "none" in line and "steady" in line, text
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["closed_form"]["reduced"]["at_rest"] is False
+
+
+# ------------------------------------------------------------------ rule 4
+
+@pytest.mark.parametrize("grid,kw", [
+    ({"k_k": [1000, 2000.5], "k_c": (400, 500)}, {}),
+    ({"h": np.array([0.0, -1e-3])}, {"model": "full", "t_final": 0.2, "dt": 1e-4}),
+    ({"k_c": [450.0, 500.0]}, {"model": "full", "t_final": 0.2, "dt": 1e-4, "key": jax.random.key(7),
+                               "board": cfc_jax.Board(control_period=2e-4, sensor_period=1e-4, delay=1)}),
+])
+def test_rule4_a_sweeps_identity_is_its_own_json_round_trip(grid, kw):
+    p = cfc_jax.paper_params(sigma_F=0.05) if "key" in kw else cfc_jax.paper_params()
+    plan = cfc_jax.plan_sweep(p, grid, **{"t_final": 0.5, **kw})
+    assert json.loads(json.dumps(plan.identity)) == plan.identity
+    again = cfc_jax.plan_sweep(p, {k: list(np.asarray(v, dtype=float)) for k, v in grid.items()},
+                               **{"t_final": 0.5, **kw})
+    assert again.identity_sha256 == plan.identity_sha256
+
+
+def test_rule4_a_noisy_sweep_on_a_board_resumes_from_its_store(tmp_path):
+    p = cfc_jax.paper_params(sigma_F=0.05, w_f=500.0)
+    kw = dict(model="full", t_final=0.2, dt=1e-4, n_save=20, progress=False, key=jax.random.key(3),
+              board=cfc_jax.Board(control_period=1e-3, sensor_period=1e-4), out=str(tmp_path / "s"))
+    first = cfc_jax.sweep(p, {"k_c": [450.0, 500.0]}, **kw)
+    again = cfc_jax.sweep(p, {"k_c": (450.0, 500.0)}, **kw)
+    assert first.info["computed"] == 2 and again.info["computed"] == 0
+    for k in first.metrics:
+        np.testing.assert_array_equal(first.metrics[k], again.metrics[k])
+
+
+@pytest.mark.parametrize("setting", [
+    ["--model", "reduced", "--float32", "--set", "k_c=80"],
+    ["--model", "full", "--set", "control_period=2e-4", "--set", "sensor_period=1e-4", "--set", "sigma_F=0.05",
+     "--set", "seed=5", "--set", "w_f=500"],
+])
+def test_rule4_a_rerun_from_the_recorded_scenario_reruns(capsys, tmp_path, setting):
+    from cfc_jax.cli import main
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(["simulate", *setting, "--set", "t_final=0.3", "--quiet", "--out", str(first)]) == 0
+    assert main(["simulate", "--config", str(first / "scenario.toml"), "--quiet", "--out", str(second)]) == 0
+    capsys.readouterr()
+    assert (second / "scenario.toml").read_text() == (first / "scenario.toml").read_text()
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (first, second))
+    assert a["dtype"] == b["dtype"] == ("float32" if "--float32" in setting else "float64")
+    model = setting[1]
+    assert a[model]["end_steady"] == b[model]["end_steady"]
+
+
+# ------------------------------------------------------------------ rule 5
+
+def _filter_expm(w, z, T):
+    from scipy.linalg import expm
+
+    A = np.array([[0.0, 1.0, 0.0], [-w * w, -2 * z * w, w * w], [0.0, 0.0, 0.0]])
+    E = expm(A * T)
+    return E[:2, :2], E[:2, 2]
+
+
+def test_rule5_the_force_filter_over_a_period_is_finite_and_exact_for_every_legal_setting():
+    """``Phi = e^{A T}``, ``Gamma`` of the board's estimator over w_f T from 1e-8 to 1e4 and
+    zeta_f from 1e-3 to 1e4 (critical damping and its neighbours included): finite; a semigroup
+    (two periods are one period twice); equal to SciPy's matrix exponential where that is
+    accurate (w_f T and zeta_f w_f T up to 20); continuous across the branches at zeta_f = 1;
+    derivatives finite and equal to central differences."""
+    from cfc_jax._board import estimator_matrices
+
+    w = 2000.0
+    zetas = [1e-3, 0.2, 0.999, 1 - 1e-7, 1.0, 1 + 1e-7, 1.001, 3.0, 50.0, 1e4]
+    periods = np.logspace(-8, 4, 25) / w
+    for z in zetas:
+        p = cfc_jax.paper_params(w_f=w, zeta_f=z)
+        for T in periods:
+            Phi, Gam = (np.asarray(v) for v in estimator_matrices(p, T))
+            Phi2, Gam2 = (np.asarray(v) for v in estimator_matrices(p, 2 * T))
+            assert np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam)), (z, T)
+            scale = np.abs(Phi2).max() + 1e-300
+            np.testing.assert_allclose(Phi @ Phi, Phi2, rtol=0, atol=1e-11 * scale + 1e-300)
+            np.testing.assert_allclose(Phi @ Gam + Gam, Gam2, rtol=0, atol=1e-11 * (np.abs(Gam2).max() + 1e-300))
+            if w * T <= 20 and z * w * T <= 20:
+                E, G = _filter_expm(w, z, T)
+                np.testing.assert_allclose(Phi, E, rtol=0, atol=1e-11 * (np.abs(E).max() + 1e-300))
+                np.testing.assert_allclose(Gam, G, rtol=0, atol=1e-11 * (np.abs(G).max() + 1e-300))
+    T = 1e-4
+    crit = np.asarray(estimator_matrices(cfc_jax.paper_params(w_f=w, zeta_f=1.0), T)[0])
+    for z in (1 - 1e-9, 1 + 1e-9):
+        near = np.asarray(estimator_matrices(cfc_jax.paper_params(w_f=w, zeta_f=z), T)[0])
+        np.testing.assert_allclose(near, crit, rtol=1e-7, atol=1e-7 * np.abs(crit).max())
+
+    def phi_sum(v):
+        Phi, Gam = estimator_matrices(cfc_jax.paper_params(w_f=v[0], zeta_f=v[1]), T)
+        return jnp.sum(Phi * jnp.array([[1.0, 1e-3], [1e-7, 1.0]])) + Gam[1] * 1e-4
+
+    for z in (0.5, 1.0, 3.0, 1e3):
+        v = np.array([w, z])
+        g = np.asarray(jax.grad(phi_sum)(jnp.asarray(v)))
+        assert np.all(np.isfinite(g))
+        for i in range(2):
+            h = 1e-5 * v[i]
+            e = np.zeros(2)
+            e[i] = h
+            fd = (float(phi_sum(jnp.asarray(v + e))) - float(phi_sum(jnp.asarray(v - e)))) / (2 * h)
+            assert g[i] == pytest.approx(fd, rel=1e-5, abs=1e-12), (z, i)
+
+
+def test_rule5_zero_start_gains_are_refused_not_taken_to_the_log(ns):
+    for expr in ("optimize_gains(P.replace(k_k=0.0), C, steps=1, t_final=0.05)",
+                 "pareto_front(P.replace(k_k=0.0), [1.0], steps=1, t_final=0.05)",
+                 "optimize_gains(P.replace(k_FV=0.0), C, gains=('k_FV',), steps=1, t_final=0.05)"):
+        refused(ns, expr, "log")

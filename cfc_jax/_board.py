@@ -149,8 +149,9 @@ def _whole(name: str, period, dt: float) -> int:
     if isinstance(period, bool) or not (math.isfinite(v) and v > 0):
         raise InputError(f"{name} must be a positive number of seconds or None, got {period!r}.")
     n = round(v / dt)
-    if n < 1 or abs(n * dt - v) > 1e-9 * v:
-        raise InputError(f"{name}={v:g} s is not a whole multiple of dt={dt:g} s ({v / dt:.4g} steps); "
+    # (a float32 period, 1e-3 as 0.0010000000475, is a multiple to 5e-8)
+    if n < 1 or abs(n * dt - v) > 1e-6 * v:
+        raise InputError(f"{name}={v!r} s is not a whole multiple of dt={dt!r} s ({v / dt:.7g} steps); "
                          f"give a multiple of dt, or a dt that divides it.")
     return int(n)
 

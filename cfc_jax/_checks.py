@@ -58,10 +58,11 @@ def real_dtype(name: str, value) -> None:
         raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
 
 
-def reals(*names: str):
+def reals(*names: str, finite: bool = False):
     """Decorate a function so that its arguments ``names`` (where given) pass ``real_dtype``
-    before it runs, under tracing too; ``None`` passes where it is the argument's default. The
-    wrapped function keeps its name, docstring and signature."""
+    before it runs, under tracing too; ``None`` passes where it is the argument's default. A
+    list or tuple is passed on as a NumPy array; ``finite``: concrete values must be finite.
+    The wrapped function keeps its name, docstring and signature."""
 
     def wrap(fn):
         sig = inspect.signature(fn)
@@ -69,11 +70,17 @@ def reals(*names: str):
 
         @functools.wraps(fn)
         def checked(*args, **kwargs):
-            given = sig.bind(*args, **kwargs).arguments
+            bound = sig.bind(*args, **kwargs)
+            given = bound.arguments
             for name in names:
                 if name in given and not (given[name] is None and name in none_ok):
-                    real_dtype(name, given[name])
-            return fn(*args, **kwargs)
+                    v = given[name]
+                    real_dtype(name, v)
+                    if isinstance(v, (list, tuple)):
+                        given[name] = v = np.asarray(v, dtype=float)
+                    if finite and is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
+                        raise InputError(f"{name} must be finite, got {_described(v)}.")
+            return fn(*bound.args, **bound.kwargs)
 
         return checked
 
@@ -109,6 +116,16 @@ def check_choice(what: str, value, choices) -> None:
     choices = tuple(choices)
     if not isinstance(value, str) or value not in choices:
         raise InputError(f"{what} must be one of {choices}, got {value!r}." + suggest(str(value), choices))
+
+
+def flag(name: str, value, none_ok: bool = False) -> bool | None:
+    """``value`` as a ``bool`` (Python or NumPy); ``None`` too with ``none_ok``. Anything else is
+    refused: a string ``"no"`` is true to Python, so a flag is never read by its truth value."""
+    if value is None and none_ok:
+        return None
+    if not isinstance(value, (bool, np.bool_)):
+        raise InputError(f"{name} must be True or False{' or None' if none_ok else ''}, got {value!r}.")
+    return bool(value)
 
 
 def whole_number(name: str, value, minimum: int = 0, integral_floats: bool = False) -> int:

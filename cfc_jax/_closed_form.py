@@ -36,11 +36,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._arm import TWO_LINK as arm
-from ._checks import check_choice, real_dtype, reals, seconds, whole_number
+from ._checks import InputError, check_choice, is_concrete, real_dtype, reals, seconds, whole_number
 from ._environment import surface_and_slope
-from ._params import Params, xi_0
+from ._params import Params, takes_params, xi_0
 from ._trajectory import desired_tangential
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
@@ -55,6 +56,7 @@ CLOSED_FORM_UNITS = {
     "tau": "s",
     "in_contact": "bool",
     "xi_dot_max": "m/s",
+    "exact": "bool",
     "at_rest": "bool",
 }
 
@@ -95,7 +97,8 @@ def _regimes(p: Params, h, F_bias=0.0):
     return contact, free
 
 
-@reals("h", "F_bias")
+@takes_params
+@reals("h", "F_bias", finite=True)
 @jax.jit
 def contact_margin(p: Params, h=None, F_bias=0.0):
     """``N = xi_0 (k_FP k_e + k_k) - k_k h + k_FP F_end (1 - k_e / k_e_hat) + F_bias`` [N]: contact
@@ -105,6 +108,7 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
     return xi_0(p) * (p.k_FP * p.k_e + p.k_k) - p.k_k * h + p.k_FP * p.F_end * _mismatch(p) + F_bias
 
 
+@takes_params
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
     desired position) and height ``c_n`` [m].
@@ -140,7 +144,8 @@ def _rest_bias(p: Params, c_tau_d, c_n, iterations: int):
     return g_n - a12 / a11 * g_tau
 
 
-@reals("h", "F_bias")
+@takes_params
+@reals("h", "F_bias", finite=True)
 @jax.jit
 def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``,
@@ -213,8 +218,8 @@ def _response(p: Params, h, xi_init):
     return start_in, r0, r1, xi_b, t_sw, crosses
 
 
-@reals("t", "h", "xi_init")
-@jax.jit
+@takes_params
+@reals("t", "h", "xi_init", finite=True)
 def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     r"""Time response of the reduced normal loop, cases 1-3 of section 4.
 
@@ -230,8 +235,15 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
 
     Args:
       p: parameters (arrays broadcast against ``t``).
-      t: times [s], any shape.
+      t: times [s] from the start (``>= 0``), any shape.
     """
+    if is_concrete(t) and np.any(np.asarray(t) < 0):
+        raise InputError(f"t must be >= 0 (seconds from the start), got a minimum of {float(np.min(t)):g} s.")
+    return _closed_form(p, t, h, xi_init)
+
+
+@jax.jit
+def _closed_form(p: Params, t, h, xi_init) -> ClosedForm:
     h = p.h if h is None else h
     xi0 = xi_0(p)
     xi_i = -xi0 if xi_init is None else xi_init
@@ -252,7 +264,8 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     )
 
 
-@reals("h")
+@takes_params
+@reals("h", finite=True)
 @jax.jit
 def edge_jump(p: Params, h=None):
     r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
@@ -274,7 +287,8 @@ def edge_jump(p: Params, h=None):
     return xi_flat + alpha * ds
 
 
-@reals("h", "xi_init")
+@takes_params
+@reals("h", "xi_init", finite=True)
 @jax.jit
 def peak_rate(p: Params, h=None, xi_init=None):
     """Largest ``|xi'|`` [m/s] after a sharp defect edge of depth ``h``, starting from
@@ -302,9 +316,16 @@ class Twin(NamedTuple):
     steady: SteadyState
     h_end: jnp.ndarray  # [m] the surface under the tool at the end
     F_bias: jnp.ndarray  # [N] the arm model error's residual force there (full model)
-    at_rest: jnp.ndarray  # bool: the surface under the tool is still at the end
+    at_rest: jnp.ndarray  # bool: a finite steady state, the surface under the tool still at the end
+    exact: jnp.ndarray  # bool: exact contact (eps_contact = 0), the contact law of the closed forms
+
+    @property
+    def holds(self):
+        """Where the twin is a comparison for the run: ``at_rest & exact``."""
+        return self.at_rest & self.exact
 
 
+@takes_params
 def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     r"""The closed-form steady state of what ``simulate(p, model, t_final)`` ends in.
 
@@ -314,22 +335,27 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     estimate (``k_e_error``), and in the full model the arm model error (``arm_error``,
     ``payload``) as the residual force ``F_bias = rest_bias(p, c_tau_d, c_n)`` at rest (the
     reduced model has no arm). ``at_rest`` is false where the surface still moves under the
-    tool at the end (a waviness or a ramp passed over at speed): there the run has no steady
-    state and the twin is no comparison. A noise-free board leaves the fixed point where it
+    tool at the end (a waviness or a ramp passed over at speed) or where the loop has no
+    finite steady state (``k_k = 0`` off contact): there the run has no steady state. ``exact``
+    is false with smooth contact (``eps_contact > 0``), whose force law the closed forms do not
+    take. Where either is false (``holds``) the twin is no comparison. A noise-free board leaves the fixed point where it
     is (every held and filtered signal is constant there); noise does not, and the twin is
     then the noise-free loop's.
     """
     check_choice("model", model, ("reduced", "full"))
     t_final = seconds("t_final", t_final)
-    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
+    # the path is still (to e^-40) from 40 / w_tau after its last corner: evaluated there, the
+    # sum of its four softplus terms does not cancel to nothing at a huge t_final
+    t_end = jnp.minimum(t_final, jnp.maximum(jnp.maximum(p.t_c1, p.t_c2), jnp.maximum(p.t_c3, p.t_c4)) + 40.0 / p.w_tau)
+    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_end, jnp.result_type(float)))
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)
-    F_bias = 0.0 * ss.xi
+    F_bias = jnp.zeros_like(ss.xi)
     if model == "full":
         # exactly 0 without an arm model error (rest_bias computes it to round-off, ~1e-17 N)
         F_bias = jnp.where((p.arm_error != 0) | (p.payload != 0), rest_bias(p, x_end, ss.c_n), 0.0)
         ss = steady_state(p, h_end, F_bias)
     rate = slope * v_end  # [m/s] of the surface under the tool
     lag = jnp.where(rate == 0, 0.0, jnp.abs(rate) * jnp.where(jnp.isfinite(ss.tau), ss.tau, jnp.inf))
-    at_rest = lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))
-    return Twin(ss, h_end, F_bias, at_rest)
+    at_rest = (lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))) & jnp.isfinite(ss.xi)
+    return Twin(ss, h_end, F_bias, at_rest, p.eps_contact == 0)

@@ -32,7 +32,7 @@ from ._arm import Trig
 from ._checks import check_choice, reals
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
-from ._params import Params, k_e_hat
+from ._params import Params, k_e_hat, takes_params
 from ._trajectory import desired_force, desired_tangential
 
 
@@ -51,6 +51,7 @@ class FullState(NamedTuple):
     F_f_dot: object  # () its rate [N/s]: the estimate of F_en'
 
 
+@takes_params
 @reals("F_d", "F_d_dot", "F_en", "chi", "s_dot", "c_n")
 def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
     r"""``c_n'`` [m/s] from the constraint ``U_n = U_v`` (eq 45), the reduced model.
@@ -329,6 +330,7 @@ PAIRED_REMAT_POLICY = {"reduced": None, "full": jax.checkpoint_policies.nothing_
 SCAN_STAGES = {"reduced": False, "full": True}
 
 
+@takes_params
 def initial_state(p: Params, model: str):
     """The start of section 5: the tool on the desired path at ``c_n = 0`` (the nominal
     surface; touching it with zero force where the real surface is nominal), moving

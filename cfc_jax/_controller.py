@@ -23,7 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from ._checks import reals
-from ._params import Params
+from ._params import Params, takes_params
 
 
 class ForceControl(NamedTuple):
@@ -34,6 +34,7 @@ class ForceControl(NamedTuple):
     U_F: object  # eq (26): U_n - U_v
 
 
+@takes_params
 @reals("F_err", "F_err_dot", "xi", "xi_dot")
 def combined_force_control(p: Params, F_err, F_err_dot, xi, xi_dot) -> ForceControl:
     """Eqs (26), (27), (29) from the force error [N], its rate [N/s] and ``xi`` [m], ``xi'`` [m/s]."""

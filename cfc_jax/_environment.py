@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import reals
-from ._params import Params
+from ._params import Params, takes_params
 
 
 def _smooth_step(z):
@@ -26,6 +26,7 @@ def _smooth_relu(z, w):
     return w * jax.nn.softplus(z / w)
 
 
+@takes_params
 @reals("x")
 def surface(p: Params, x):
     r"""Height of the real surface ``s(x)`` [m] at path position ``x = c_tau`` [m].
@@ -82,6 +83,7 @@ def _branch(eps, smooth, exact):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), s, x)
 
 
+@takes_params
 @reals("d")
 def contact(p: Params, d):
     r"""Normal force and contact indicator for the penetration ``d = c_n - s`` [m].
@@ -95,7 +97,7 @@ def contact(p: Params, d):
     """
     def exact():
         f = p.k_e * jnp.minimum(d, 0.0)
-        return f, (d < 0).astype(f.dtype)
+        return f, jnp.less(d, 0).astype(f.dtype)  # (jnp: d may be a Python float)
 
     def smooth(eps):
         return -p.k_e * eps * jax.nn.softplus(-d / eps), jax.nn.sigmoid(-d / eps)

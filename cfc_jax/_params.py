@@ -20,6 +20,7 @@ Sign conventions (docs/model_notes.md section 1, written down once here):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -253,10 +254,30 @@ def _check_joint(p: Params) -> None:
             raise InputError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
 
 
+def check_params(p, what: str) -> None:
+    """Refuse anything but a ``Params`` as ``what``'s parameters."""
+    if not isinstance(p, Params):
+        raise InputError(f"{what} takes a cfc_jax.Params (cfc_jax.paper_params(), cfc_jax.Params(...)) as its "
+                         f"parameters, got {type(p).__name__}.")
+
+
+def takes_params(fn):
+    """Decorate a function whose first argument is a ``Params``: anything else is refused in one
+    line naming the function (before an AttributeError deep inside it)."""
+
+    @functools.wraps(fn)
+    def checked(p, *args, **kwargs):
+        check_params(p, fn.__name__)
+        return fn(p, *args, **kwargs)
+
+    return checked
+
+
 def check_one_set(p: Params, what: str, batch_hint: str, concrete: bool = False) -> None:
     """Refuse a batched ``Params`` (a field of shape other than ``()``) with one line that says
     "batched", names the field and ``batch_hint`` (where to ``vmap``); ``concrete``: refuse
     traced fields too (for what computes with NumPy)."""
+    check_params(p, what)
     for k in ARRAY_FIELDS:
         v = getattr(p, k)
         if concrete and not is_concrete(v):
@@ -316,11 +337,13 @@ def case_study_params(**overrides) -> Params:
     return Params(**base)
 
 
+@takes_params
 def k_e_hat(p: Params):
     """The controller's estimate of the stiffness, ``k_e (1 + k_e_error)`` [N/m]."""
     return p.k_e * (1.0 + p.k_e_error)
 
 
+@takes_params
 def xi_0(p: Params):
     """Environment deformation under the demanded force, ``xi_0 = F_end / k_e`` [m] (eq 30), as the
     controller computes it: with its stiffness estimate ``k_e_hat`` (``k_e`` unless ``k_e_error``)."""

@@ -17,7 +17,7 @@ import numpy as np
 from . import _closed_loop
 from ._checks import InputError, check_choice, is_concrete, mem_available, seconds, whole_number
 from ._io import CfcWarning
-from ._params import ARRAY_FIELDS, Params, check_one_set
+from ._params import ARRAY_FIELDS, Params, check_one_set, check_params
 from ._stability import max_stable_dt
 
 DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
@@ -42,6 +42,7 @@ def rollout_bytes(model: str, n_samples: int) -> float:
 
 def check_unbatched(p: Params, what: str = "simulate") -> None:
     """Refuse a batched ``Params`` outside ``vmap`` with one line naming the field."""
+    check_params(p, what)
     batched = [k for k in ARRAY_FIELDS if np.shape(getattr(p, k)) != ()]
     k = batched[0] if batched else "k_k"
     check_one_set(p, what, f"batch with jax.vmap (e.g. jax.vmap(lambda v: cfc_jax.simulate(p.replace({k}=v)))(values)) "
@@ -126,7 +127,7 @@ def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
                          f"(t_final={t_final:g} s, dt={dt:g} s): nothing after t = 0 would be saved.")
     n_seg = math.ceil(n_steps / save_every)
     run = n_seg * save_every
-    if run - n_steps > max(1, 0.01 * n_steps):
+    if run - n_steps > 0.01 * n_steps:
         raise InputError(
             f"save_every={save_every} does not divide the run's {n_steps} steps: the horizon would stretch "
             f"from {t_final:g} s to {run * dt:g} s. Use a save_every that divides {n_steps}, or adjust t_final."

@@ -24,7 +24,6 @@ from ._integrators import INTEGRATORS, staged
 from ._params import Params
 from ._planning import (
     CHECKPOINTS,
-    all_concrete,
     check_unbatched,
     checkpoint_mode,
     plan_steps,
@@ -32,7 +31,7 @@ from ._planning import (
     rollout_bytes,
     warn_reduced_limits,
 )
-from ._workspace import check_workspace
+from ._workspace import check_workspace, workspace_known
 
 # A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
 DIVERGENCE_LIMIT = 1e8
@@ -312,8 +311,6 @@ def simulate(
     """
     check_choice("model", model, _closed_loop.MODELS)
     check_choice("integrator", integrator, INTEGRATORS)
-    if not isinstance(params, Params):
-        raise TypeError(f"params must be a cfc_jax.Params, got {type(params).__name__}.")
     check_unbatched(params)
     t_final = seconds("t_final", t_final)
     board = _board.as_board(board)
@@ -325,7 +322,7 @@ def simulate(
         sampling = _board.plan(params, model, dt, t_final, board, key)
         warn_reduced_limits(params, model)
         check_memory(rollout_bytes(model, n_seg + 1), "the saved samples", "save fewer samples (save_every)")
-        if model == "full" and all_concrete(params):
+        if model == "full" and workspace_known(params):  # (a vmap over gains keeps the path concrete)
             check_workspace(params, t_final)
     static = None if sampling is None else sampling.static()
     counts = None if sampling is None else sampling.counts()

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import _board, _closed_loop, _compile, _processes, _store
 from ._board import Board, Sampling
-from ._checks import InputError, check_choice, check_memory, real_array, seconds, whole_number
+from ._checks import InputError, check_choice, check_memory, flag, real_array, seconds, whole_number
 from ._closed_form import CLOSED_FORM_UNITS, peak_rate, twin
 from ._compile import compiler_options
 from ._integrators import INTEGRATORS
@@ -59,8 +59,8 @@ class SweepResult:
     ``closed_form``: the closed-form twins of what each run ends in (``twin``: the surface
     under the tool at the end, the stiffness estimate and, in the full model, the arm model
     error) and ``peak_rate`` (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``), with
-    ``at_rest``: where it is false the surface still moves under the tool at the end, the run
-    has no steady state and the steady twins are NaN. ``units`` maps every
+    ``at_rest`` and ``exact`` (``twin``'s): where either is false (the surface still moves under
+    the tool at the end, no finite steady state, or smooth contact) the steady twins are NaN. ``units`` maps every
     name to its unit; ``info`` records how the sweep was run.
     """
 
@@ -98,6 +98,8 @@ class SweepResult:
 
 
 def _grid_axes(params: Params, grid: dict) -> dict:
+    if not isinstance(grid, dict):
+        raise InputError(f"grid must be a dict of field name -> 1-D array of values, got {type(grid).__name__}.")
     if not grid:
         raise InputError("grid is empty: give at least one field name -> 1-D array of values.")
     axes = {}
@@ -238,7 +240,8 @@ def _chunking(chunk_size, total: int, n_dev: int) -> tuple[int, int, int]:
     XLA's CPU code then runs each sample through the same vector instructions whatever the
     chunk size (a scalar remainder loop rounds differently), so chunked, unchunked and
     resumed sweeps on any number of devices agree bit for bit."""
-    chunk = min(total, DEFAULT_CHUNK) if chunk_size is None else whole_number("chunk_size", chunk_size, 1, integral_floats=True)
+    chunk = min(total, DEFAULT_CHUNK if chunk_size is None else
+                whole_number("chunk_size", chunk_size, 1, integral_floats=True))  # (no chunk beyond the grid)
     chunk = LANES * math.ceil(chunk / LANES)
     batch, tile = _tiling(chunk, n_dev)
     return chunk, batch, tile
@@ -255,6 +258,8 @@ def _identity(params: Params, axes: dict, fixed: dict, model, integrator, t_fina
                                                  delay=sampling.delay,
                                                  key=_key_spec(key) if sampling.noisy else None),
         grid={k: {"values": v.tolist(), "unit": UNITS[k]} for k, v in axes.items()},
+        # (the text a store is keyed on sorts the keys: the axes' order is kept here)
+        axis_order=list(axes),
         fixed={k: {"value": v, "unit": UNITS[k]} for k, v in fixed.items()},
         code={"version": code["version"], "source_sha256": code["source_sha256"], "jax": code["jax"],
               "jaxlib": code["jaxlib"]},
@@ -265,6 +270,18 @@ def _identity(params: Params, axes: dict, fixed: dict, model, integrator, t_fina
     return json.loads(json.dumps(ident))
 
 
+def _check_devices(devices) -> tuple:
+    if devices is None:
+        return tuple(jax.local_devices())
+    if isinstance(devices, (str, bytes, jax.Device)) or not hasattr(devices, "__iter__"):
+        raise InputError(f"devices must be a sequence of jax devices (e.g. jax.local_devices()) or None, got {devices!r}.")
+    devices = tuple(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices) or len(set(devices)) != len(devices):
+        raise InputError(f"devices must be a non-empty sequence of distinct jax devices (e.g. jax.local_devices()), "
+                         f"got {devices!r}.")
+    return devices
+
+
 def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: float = 10.0, dt: float | None = None,
                chunk_size: int | None = None, devices=None, integrator: str = "rk4", n_save: int = 500,
                check_stability: bool = True, board: Board | None = None, key=None) -> SweepPlan:
@@ -272,6 +289,7 @@ def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: floa
     refusal ``sweep`` would make before its first chunk, as an ``InputError``."""
     check_choice("model", model, _closed_loop.MODELS)
     check_choice("integrator", integrator, INTEGRATORS)
+    check_stability = flag("check_stability", check_stability)
     n_save = whole_number("n_save", n_save, 1)
     board = _board.as_board(board)
     dt = None if dt is None else seconds("dt", dt, " or None")
@@ -283,12 +301,15 @@ def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: floa
                           sampled=_board.asks_for_board(model, board))
     _check_work(t_final, dt, total)
     n_steps = max(1, int(round(t_final / dt)))
+    # the largest interval that divides the run and saves at least n_save samples after t = 0
     save_every = max(1, n_steps // min(n_save, n_steps))
+    while n_steps % save_every:
+        save_every -= 1
     t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
     # a noisy grid needs a key as a noisy Params does
     noisy_grid = any(k in axes and np.any(axes[k] > 0) for k in ("sigma_F", "sigma_q"))
     sampling = _board.plan(params.replace(sigma_F=1.0) if noisy_grid else params, model, dt, t_final, board, key)
-    devices = tuple(jax.local_devices() if devices is None else devices)
+    devices = _check_devices(devices)
     chunk, batch, tile = _chunking(chunk_size, total, len(devices))
     itemsize = jnp.zeros((), float).dtype.itemsize
     # the saved xi of the tiles in flight (one per device) and their temporaries; the results
@@ -458,8 +479,9 @@ def sweep(
         different grid, fixed parameters, code version, jax version or dtype for the
         same folder raise ``ValueError``, and so does a damaged or foreign chunk file
         (naming it).
-      n_save: states kept per run for the settling time (its resolution is
-        ``t_final / n_save``); peaks, RMS and contact fractions use every step.
+      n_save: states kept per run for the settling time, at least this many (at the largest
+        spacing that divides the run's steps; its resolution is about ``t_final / n_save``);
+        peaks, RMS and contact fractions use every step.
       progress: progress line on stderr (default: only on a terminal).
       check_stability: see ``dt``.
       force: with ``out``, recompute every chunk (the store is started afresh).
@@ -501,6 +523,9 @@ def sweep(
 
 def _sweep(params, grid, model, t_final, dt, chunk_size, devices, out, integrator, n_save, progress, check_stability,
            force, board, key) -> SweepResult:
+    progress, force = flag("progress", progress, none_ok=True), flag("force", force)
+    if out is not None and not (isinstance(out, (str, os.PathLike)) and os.fspath(out)):
+        raise InputError(f"out must be a folder path (a str or os.PathLike) or None, got {out!r}.")
     plan = plan_everywhere(params, grid, out, model=model, t_final=t_final, dt=dt, chunk_size=chunk_size,
                            devices=devices, integrator=integrator, n_save=n_save, check_stability=check_stability,
                            board=board, key=key)
@@ -596,11 +621,11 @@ def _closed_form_grid(plan: SweepPlan) -> dict:
     tw = twin(p, plan.model, plan.t_final)
     ss = tw.steady
 
-    def steady(v):  # no steady twin where the run cannot end at rest
-        return jnp.where(tw.at_rest, v, jnp.nan)
+    def steady(v):  # no steady twin where the run cannot end at rest, or not in this contact law
+        return jnp.where(tw.holds, v, jnp.nan)
 
     out = dict(
         xi_ss=steady(ss.xi), F_err_ss=steady(ss.F_err), F_en_ss=steady(ss.F_en), tau=steady(ss.tau),
-        in_contact=ss.in_contact, xi_dot_max=peak_rate(p), at_rest=tw.at_rest,
+        in_contact=ss.in_contact, xi_dot_max=peak_rate(p), at_rest=tw.at_rest, exact=tw.exact,
     )
     return {k: np.broadcast_to(np.asarray(v), plan.shape).copy() for k, v in out.items()}

@@ -16,9 +16,10 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import reals
-from ._params import Params
+from ._params import Params, takes_params
 
 
+@takes_params
 @reals("t")
 def desired_tangential(p: Params, t):
     """``(c_tau_d [m], c_tau_d' [m/s], c_tau_d'' [m/s^2])`` at time ``t`` [s] (eq 77)."""

@@ -7,10 +7,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import InputError, real_number, seconds
+from ._checks import InputError, is_concrete, real_number, seconds
 from ._environment import surface
-from ._params import Params
+from ._params import ARRAY_FIELDS, Params, check_one_set, from_leaves
 from ._trajectory import desired_tangential
+
+# the fields that decide the path and the depth the tool is pressed to
+PATH_FIELDS = ("c0", "v_max", "w_tau", "t_c1", "t_c2", "t_c3", "t_c4", "h", "x_defect", "w_edge", "L_defect", "F_end",
+               "k_e", "l1", "l2")
+
+
+def workspace_known(p: Params) -> bool:
+    """Whether the fields ``check_workspace`` reads are values (not traced)."""
+    return all(is_concrete(getattr(p, k)) for k in PATH_FIELDS)
 
 
 @jax.jit
@@ -31,8 +40,12 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
     if not 0 <= min_sin < 1:
         raise InputError(f"min_sin must be in [0, 1) (|sin(q2 - q1)| of the most folded or stretched arm allowed), "
                          f"got {min_sin!r}.")
+    check_one_set(p, "check_workspace", "call it once per set")
     ts = np.linspace(0.0, seconds("t_final", t_final), 257)
-    x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(p, jnp.asarray(ts)))
+    # the path's fields alone (the others may be traced: a vmap or grad over the gains)
+    path = from_leaves(p.profile, [getattr(p, k) if k in PATH_FIELDS else 1.0 for k in ARRAY_FIELDS])
+    with jax.ensure_compile_time_eval():  # values also under a caller's jit (parameters closed over)
+        x, s_path = (np.asarray(v, dtype=float) for v in _path_and_surface(path, jnp.asarray(ts)))
     deep = float(np.min(s_path)) + min(0.0, float(p.F_end) / float(p.k_e))
     l1, l2 = float(p.l1), float(p.l2)
     for y in (0.0, deep):

@@ -227,10 +227,16 @@ def _twin_summary(p, model: str, t_final: float, scenario: dict) -> dict:
     out: ``xi`` etc. ``None`` where the run cannot end at rest."""
     tw = twin(p, model, t_final)
     ss = tw.steady
-    out = {"h_end": float(tw.h_end), "F_bias": float(tw.F_bias), "at_rest": bool(tw.at_rest), "note": ""}
-    if not bool(tw.at_rest):
-        out.update(xi=None, F_err=None, F_en=None, tau=None, in_contact=None,
-                   note=f"no steady state: the {p.profile} surface still moves under the tool at t = {t_final:g} s")
+    out = {"h_end": float(tw.h_end), "F_bias": float(tw.F_bias), "at_rest": bool(tw.at_rest),
+           "exact": bool(tw.exact), "note": ""}
+    if not bool(tw.holds):
+        if not bool(tw.exact):
+            note = f"smooth contact (eps_contact = {float(p.eps_contact):g} m): the closed forms are of exact contact"
+        elif not np.isfinite(float(ss.xi)):
+            note = "no steady state: the loop has no finite rest point (k_k = 0 off the surface)"
+        else:
+            note = f"no steady state: the {p.profile} surface still moves under the tool at t = {t_final:g} s"
+        out.update(xi=None, F_err=None, F_en=None, tau=None, in_contact=None, note=note)
         return out
     out.update(xi=float(ss.xi), F_err=float(ss.F_err), F_en=float(ss.F_en), tau=float(ss.tau),
                in_contact=bool(ss.in_contact))
@@ -359,12 +365,12 @@ def sweep_cmd(args, raw, scenario) -> dict:
         res.to_xarray().to_netcdf(tmp, engine="scipy")
         os.replace(tmp, nc)  # atomically, as every other file
         summary["netcdf"] = nc
-    no_twin = int((~res.closed_form["at_rest"]).sum())
+    no_twin = int((~(res.closed_form["at_rest"] & res.closed_form["exact"])).sum())
     summary["n_without_steady_twin"] = no_twin
     if largest is None:
         dev_line = ("  largest |xi_ss - closed form|: none to report (no combination settled without diverging"
-                    + (f"; {no_twin} end where the surface still moves, with no steady state to compare" if no_twin
-                       else "") + ")")
+                    + (f"; {no_twin} without a steady twin: the surface still moves under the tool at the end, no "
+                       "finite rest point, or smooth contact" if no_twin else "") + ")")
     else:
         at = ", ".join(f"{k}={v:.4g}" for k, v in largest["at"].items())
         dev_line = f"  largest |xi_ss - closed form| over the settled runs = {largest['value']:.3g} m at {at}"

@@ -265,11 +265,20 @@ def jit(fun=None, *, options=None, **kwargs):
     return call
 
 
+def max_host_devices() -> int:
+    """The most CPU devices ``use_host_devices`` makes: 8 per core (XLA starts threads per
+    device, and aborts when it cannot)."""
+    return 8 * (os.cpu_count() or 1)
+
+
 def use_host_devices(n: int) -> None:
     """Split this machine's CPU into ``n`` JAX devices (``jax_num_cpu_devices``), so a
     sweep's batch is sharded over ``n`` cores, and compile loops as single kernels
     (``use_loop_kernels``). Must run before any JAX computation."""
     n = whole_number("use_host_devices: n (devices)", n, 1)
+    if n > max_host_devices():
+        raise InputError(f"use_host_devices: n={n:,} devices is more than {max_host_devices()} (8 per core of this "
+                         "machine); XLA starts a thread per device.")
     use_loop_kernels()
     if backend_started():
         if len(jax.devices("cpu")) == n:

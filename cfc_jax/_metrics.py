@@ -19,7 +19,7 @@ from . import _closed_loop, _compile
 from ._checks import InputError, check_choice, real_dtype, real_number, whole_number
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
-from ._params import Params
+from ._params import Params, check_one_set
 from ._rollout import Rollout, healthy, start_flags, system
 
 # ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
@@ -238,6 +238,7 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     """Metrics of one run (unbatched; ``sweep`` vmaps it). See ``sweep`` for their meaning."""
     check_choice("model", model, tuple(_closed_loop.MODELS))
     check_choice("integrator", integrator, tuple(INTEGRATORS))
+    check_one_set(p, "rollout_metrics", "vmap it over the batch (as sweep does)")
     real_dtype("dt", dt)
     n_seg, save_every = whole_number("n_seg", n_seg, 1), whole_number("save_every", save_every, 1)
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,

@@ -34,7 +34,7 @@ import optax
 
 from . import _board, _compile
 from ._board import Board
-from ._checks import InputError, check_choice, real_array, real_number, seconds, whole_number
+from ._checks import InputError, check_choice, flag, real_array, real_number, seconds, whole_number
 from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
@@ -413,6 +413,11 @@ class OptimizePlan:
         return None
 
 
+# a bound on an optimization's steps far above any use (the command line takes 15 by default,
+# optimize_gains 30): a mistyped count is refused rather than run for days
+MAX_OPTIMIZE_STEPS = 100_000
+
+
 def _check_settings(gains: tuple, model, mode, aggregate, steps, cvar_alpha) -> int:
     check_names(gains, "gains")
     if not gains or len(set(gains)) != len(gains):
@@ -421,6 +426,9 @@ def _check_settings(gains: tuple, model, mode, aggregate, steps, cvar_alpha) -> 
     check_choice("mode", mode, ("auto", "reverse", "forward"))
     check_choice("aggregate", aggregate, AGGREGATES)
     steps = whole_number("steps", steps, 0)
+    if steps > MAX_OPTIMIZE_STEPS:
+        raise InputError(f"steps={steps:,} is more than {MAX_OPTIMIZE_STEPS:,} (each step is a run of every scenario "
+                         "and its gradient); resume from a checkpoint to go on.")
     if not (0 < real_number("cvar_alpha", cvar_alpha) <= 1):
         raise InputError(f"cvar_alpha must be in (0, 1] (the share of worst scenarios averaged), got {cvar_alpha!r}.")
     return steps
@@ -537,14 +545,14 @@ class _Programs:
                 key, plan.gains, plan.model, plan.t_final, plan.dt, plan.save_every, plan.aggregate, plan.cvar_alpha,
                 plan.mode, optimizer, cost, plan.board, plan.key_impl, plan.remat)
         except TypeError as e:  # the compiled programs are cached by structure: the key must hash
-            raise InputError(f"optimizer and cost must be hashable (optax transformations and functions are): {e}"
-                             ) from None
+            raise InputError("optimizer and cost must be hashable (optax transformations and functions are): "
+                             f"{str(e).splitlines()[0]}") from None
         self.args = (plan.params, scen_j, cost_arg)
         n = plan.n_scenarios
         try:
             out = jax.eval_shape(lambda x: self.loss(x, jnp.zeros((n,), bool), *self.args), jnp.zeros(len(plan.gains)))
         except TypeError as e:
-            raise InputError(f"cost must map a Rollout to a scalar: {e}") from None
+            raise InputError(f"cost must map a Rollout to a scalar: {str(e).strip().splitlines()[0]}") from None
         if out[1][1].shape != (n,):
             raise InputError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
 
@@ -637,6 +645,11 @@ def _start(plan: OptimizePlan, programs: _Programs) -> tuple[_Progress, str]:
 def _take_step(plan: OptimizePlan, programs: _Programs, run: _Progress, k: int) -> str | None:
     """Step ``k``: the update, the bound checks, the objective and gradient at the new iterate.
     Returns why the optimization stops there (the iterate is then kept), or ``None``."""
+    if run.value is not None and not np.isfinite(float(run.value)):
+        stopped = (f"the cost is {float(run.value)} at the gains of step {k} on runs that did not diverge (the cost "
+                   "function returned a non-finite value)")
+        warnings.warn(f"optimize_gains stopped after {k} steps: {stopped}.", CfcWarning, stacklevel=3)
+        return stopped
     lo, hi = plan.log_bounds()
     x_prev = run.x
     x, state, clipped = programs.step(run.x, run.state, run.value, run.grad, run.exclude, *programs.args,
@@ -759,6 +772,13 @@ def optimize_gains(
         on fixed keys, so that the gradient is that of one deterministic function).
         ``scenario_losses`` and ``diverged`` are then ``(S x K,)``, scenario-major.
     """
+    progress = flag("progress", progress, none_ok=True)
+    if callback is not None and not callable(callback):
+        raise InputError(f"callback must be a function callback(step, loss, gains) or None, got {callback!r}.")
+    if optimizer is not None and not (callable(getattr(optimizer, "init", None))
+                                      and callable(getattr(optimizer, "update", None))):
+        raise InputError(f"optimizer must be an optax GradientTransformation (e.g. cfc_jax.default_optimizer(), "
+                         f"optax.adam(0.1)) or None, got {optimizer!r}.")
     plan = plan_optimize(params, cost, gains, model, scenarios, steps, bounds, t_final, dt, save_every, aggregate,
                          cvar_alpha, mode, checkpoint, board, keys)
     programs = _Programs(plan, optimizer)

@@ -36,7 +36,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from ._checks import InputError, seconds, whole_number
-from ._compile import use_host_devices, use_loop_kernels
+from ._compile import max_host_devices, use_host_devices, use_loop_kernels
 
 
 def start_processes(coordinator: str | None = None, num_processes: int | None = None,
@@ -55,6 +55,9 @@ def start_processes(coordinator: str | None = None, num_processes: int | None = 
     timeout = seconds("timeout", timeout)
     if host_devices is not None:
         host_devices = whole_number("host_devices", host_devices, 1)
+        if host_devices > max_host_devices():
+            raise InputError(f"host_devices={host_devices:,} is more than {max_host_devices()} (8 per core of this "
+                             "machine).")
     if (coordinator is None) != (num_processes is None) or (coordinator is None) != (process_id is None):
         raise InputError("give the coordinator (HOST:PORT), the number of processes and this process's id "
                          "together, or none of them (a cluster launcher's environment).")

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from . import _board, _closed_loop, _compile
 from ._adjoint import rk4_adjoint
 from ._board import Board
-from ._checks import check_choice, check_memory, seconds
+from ._checks import check_choice, check_memory, flag, seconds
 from ._integrators import INTEGRATORS, staged
 from ._params import Params
 from ._planning import (
@@ -312,6 +312,7 @@ def simulate(
     check_choice("model", model, _closed_loop.MODELS)
     check_choice("integrator", integrator, INTEGRATORS)
     check_unbatched(params)
+    check_stability = flag("check_stability", check_stability)
     t_final = seconds("t_final", t_final)
     board = _board.as_board(board)
     # the checks on concrete parameters computed as values also under a caller's jit (with the

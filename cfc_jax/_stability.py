@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import TWO_LINK as arm
-from ._checks import check_choice, seconds
+from ._checks import InputError, check_choice, flag, seconds
 from ._closed_loop import MODELS
 from ._integrators import INTEGRATORS, amplification
 from ._params import Params, check_one_set
@@ -77,6 +77,7 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     check_choice("model", model, MODELS)
     check_one_set(p, "modes", "call it once per set, or max_stable_dts for a sequence of sets", concrete=True)
     t_final = seconds("t_final", t_final)
+    sampled = flag("sampled", sampled)
     with jax.ensure_compile_time_eval():  # values also under a caller's jit (parameters closed over)
         if model == "full":
             check_workspace(p, t_final)
@@ -174,5 +175,11 @@ def max_stable_dts(ps, model: str, integrator: str = "rk4", t_final: float = 10.
     """``max_stable_dt``'s bounds [s] for a sequence of concrete, unbatched parameters, as one
     array ``(n,)``: the same numbers, found together."""
     check_choice("integrator", integrator, tuple(INTEGRATORS))
+    if isinstance(ps, Params) or not hasattr(ps, "__iter__"):
+        raise InputError(f"max_stable_dts takes a sequence of unbatched Params, got {type(ps).__name__} (for one set: "
+                         "max_stable_dt).")
+    ps = list(ps)
+    for i, p in enumerate(ps):
+        check_one_set(p, f"max_stable_dts (item {i})", "give one Params per set", concrete=True)
     ms = [modes(p, model, t_final, sampled) for p in ps]
     return _limits(ms, integrator)[0] if ms else np.zeros(0)

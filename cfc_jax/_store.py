@@ -31,8 +31,20 @@ def write_chunk(folder: str, index: int, ident_sha: str, columns: dict) -> None:
     write_npz(chunk_path(folder, index), identity_sha256=np.array(ident_sha), chunk_index=np.array(index), **columns)
 
 
+def _file_path(path) -> str:
+    if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
+        raise InputError(f"path must be a file path (a str or os.PathLike), got {path!r}.")
+    return os.fspath(path)
+
+
 def save_result(path: str, coords: dict, metrics: dict, closed_form: dict, units: dict, info: dict) -> None:
     """One self-describing ``.npz``: coordinates, metrics, closed forms, units, info."""
+    path = _file_path(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise InputError(f"{path} is a folder; give a file path such as {os.path.join(path, 'result.npz')}.")
+    if not os.path.isdir(folder):
+        raise InputError(f"{path}: the folder {folder} does not exist (or is a file).")
     arrays = {f"coord:{k}": v for k, v in coords.items()}
     arrays.update({f"metric:{k}": v for k, v in metrics.items()})
     arrays.update({f"closed_form:{k}": v for k, v in closed_form.items()})
@@ -42,6 +54,7 @@ def save_result(path: str, coords: dict, metrics: dict, closed_form: dict, units
 
 def load_result(path: str) -> tuple[dict, dict, dict, dict, dict]:
     """``(coords, metrics, closed_form, units, info)`` of a file ``save_result`` wrote."""
+    path = _file_path(path)
     try:
         with open(path, "rb") as fh, np.load(fh) as z:
             meta = json.loads(str(z["meta"]))

@@ -38,11 +38,17 @@ def scenario_from_args(args):
     raw = load_toml(args.config) if getattr(args, "config", None) else {}
     for a in getattr(args, "set", []):
         apply_set(raw, a)
+    given = set()
     for g in getattr(args, "grid", []):
         if "=" not in g:
             raise UsageError(f"--grid {g!r}: expected NAME=AXIS.")
         k, v = (s.strip() for s in g.split("=", 1))
+        if k in given:
+            raise UsageError(f"--grid {k} is given twice; give each axis once (NAME=a,b,c or NAME=start:stop:count).")
+        given.add(k)
         raw.setdefault("grid", {})[k] = v
+    if getattr(args, "chunk_size", None) is not None:  # recorded: the sweep's store is keyed on it
+        raw["chunk_size"] = args.chunk_size
     if getattr(args, "float32", False):  # recorded, so that --config out/scenario.toml reruns in it
         raw["dtype"] = "float32"
     return raw, resolve(raw)
@@ -321,7 +327,8 @@ def _grid(scenario) -> dict:
 
 def _sweep_settings(args, scenario) -> dict:
     """``sweep``'s (and ``plan_sweep``'s) settings from the scenario and the options."""
-    return dict(model=scenario["model"], t_final=scenario["t_final"], dt=scenario.get("dt"), chunk_size=args.chunk_size,
+    return dict(model=scenario["model"], t_final=scenario["t_final"], dt=scenario.get("dt"),
+                chunk_size=scenario.get("chunk_size"),
                 integrator=scenario["integrator"], **board_settings(scenario))
 
 
@@ -390,6 +397,10 @@ def sweep_cmd(args, raw, scenario) -> dict:
     return summary
 
 
+# noise keys of an optimization: each multiplies the scenarios run at every step
+MAX_KEYS = 4096
+
+
 def _optimize_settings(scenario) -> dict:
     """``optimize_gains``' (and ``plan_optimize``'s) arguments from the scenario: the tracking
     cost of ``[optimize]``, its gains, scenarios and steps, and with noise the expected cost
@@ -401,7 +412,10 @@ def _optimize_settings(scenario) -> dict:
     settings = board_settings(scenario)
     key = settings.pop("key", None)
     if key is not None:
-        settings["keys"] = jax.random.split(key, int(o.get("n_keys", 4)))
+        n_keys = int(o.get("n_keys", 4))
+        if not 1 <= n_keys <= MAX_KEYS:
+            raise InputError(f"optimize.n_keys must be in 1 .. {MAX_KEYS} (every scenario runs once per key), got {n_keys}.")
+        settings["keys"] = jax.random.split(key, n_keys)
     elif "n_keys" in o:
         raise InputError(f"optimize.n_keys = {o['n_keys']} averages the cost over noise keys, and this scenario draws "
                          "no noise: give model = 'full', sensor_period and sigma_F or sigma_q > 0, or leave n_keys out.")

@@ -11,6 +11,7 @@ A scenario holds everything a run needs::
     sensor_period = 1e-4       # [s], optional
     delay = 0                  # sensor periods, optional
     seed = 0                   # noise key (with sigma_F or sigma_q > 0)
+    chunk_size = 4096          # a sweep's combinations per chunk (what --chunk-size sets)
 
     [params]                   # any cfc_jax.Params field; see cfc_jax.UNITS
     k_k = 24000.0
@@ -33,6 +34,7 @@ Every problem is a ``ScenarioError`` with one readable message (the CLI exits 2)
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import jax
@@ -58,7 +60,9 @@ except ModuleNotFoundError:  # pragma: no cover
 
 TOP = {"model": str, "t_final": float, "dt": float, "base": str, "integrator": str, "dtype": str,
        # the controller on a board (full model; cfc_jax.simulate's settings of the same names)
-       "control_period": float, "sensor_period": float, "delay": int, "seed": int}
+       "control_period": float, "sensor_period": float, "delay": int, "seed": int,
+       # a sweep's chunks (its store is keyed on them: recorded, so that a rerun resumes it)
+       "chunk_size": int}
 OPTIMIZE = {"gains": list, "w_F": float, "w_xi": float, "w_u": float, "t_start": float, "steps": int,
             "aggregate": str, "scenarios": dict, "n_keys": int}
 SECTIONS = ("params", "grid", "optimize")
@@ -75,10 +79,19 @@ def _close(name, choices):
     return suggest(name, tuple(choices))
 
 
+# a scenario file is a few lines; a larger one is not one (a device such as /dev/zero never ends)
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_toml(path: str) -> dict:
     try:
+        if os.path.exists(path) and not os.path.isdir(path) and not os.path.isfile(path):
+            raise ScenarioError(f"config file {path!r} is not a regular file.")
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read(MAX_CONFIG_BYTES + 1)
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ScenarioError(f"config file {path!r} is larger than {MAX_CONFIG_BYTES // 1024} KiB: not a scenario.")
+        return tomllib.loads(data.decode("utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"config file {path!r} does not exist.") from None
     except IsADirectoryError:

@@ -28,6 +28,8 @@ def is_concrete(x: Any) -> bool:
 
 def _described(value) -> str:
     dtype = getattr(value, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        return "a jax.random key"
     if dtype is not None and getattr(value, "shape", ()) != ():
         return f"an array of {dtype}"
     return f"{value!r}" if dtype is None else f"{value!r} ({dtype})"
@@ -41,9 +43,20 @@ def real_dtype(name: str, value) -> None:
         raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
     if isinstance(value, (list, tuple)):  # NumPy would turn [1.0, True] into [1.0, 1.0]
         for v in value:
+            if type(v) is int and not -1e308 < v < 1e308:
+                raise InputError(f"{name} must be a real number or an array of them, got an integer beyond the "
+                                 "float range.")
             if type(v) not in (float, int):  # the common case, ~30 ns an element
                 real_dtype(name, v)
         return
+    if isinstance(value, np.ma.MaskedArray):  # its masked entries would be used as numbers
+        raise InputError(f"{name} must be a real number or an array of them, got a masked array (fill it: "
+                         "np.ma.filled(a, value), or drop the masked entries).")
+    if isinstance(value, jax.ShapeDtypeStruct):
+        raise InputError(f"{name} must be a real number or an array of them, got a shape-and-dtype description "
+                         f"({value}).")
+    if isinstance(value, int) and not -1e308 < value < 1e308:
+        raise InputError(f"{name} must be a real number or an array of them, got an integer beyond the float range.")
     dtype = getattr(value, "dtype", None)
     if dtype is None:
         try:
@@ -54,6 +67,8 @@ def real_dtype(name: str, value) -> None:
         kind = np.dtype(dtype).kind
     except TypeError:  # a jax.random key's dtype
         kind = "V"
+    if kind == "V" and dtype == jax.numpy.bfloat16:  # (NumPy does not know it as a float)
+        kind = "f"
     if kind not in "iuf":
         raise InputError(f"{name} must be a real number or an array of them, got {_described(value)}.")
 

@@ -39,7 +39,7 @@ from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, with_fields
-from ._planning import check_unbatched, plan_steps, resolve_dt, reverse_checkpoint
+from ._planning import check_scale, check_unbatched, plan_steps, resolve_dt, reverse_checkpoint
 from ._rollout import Rollout
 from ._stability import max_stable_dts
 from ._workspace import check_workspace
@@ -514,8 +514,9 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     if unstable:
         warnings.warn(f"optimize_gains: scenario(s) {list(unstable)} set aside: at the start gains dt={dt:g} s is "
                       "beyond their stability bound.", CfcWarning, stacklevel=3)
-    if model == "full":
-        for q in scen_params:
+    for q in scen_params:
+        check_scale(q, model)
+        if model == "full":
             check_workspace(q, t_final)
     return dataclasses.replace(plan, unstable=unstable)
 

@@ -48,8 +48,8 @@ _FIELDS: dict[str, tuple[str, str]] = {
     "k_e": ("N/m", "pos"),
     "h": ("m", "any"),
     "x_defect": ("m", "any"),
-    "w_edge": ("m", "pos"),
-    "L_defect": ("m", "pos"),
+    "w_edge": ("m", "length"),
+    "L_defect": ("m", "length"),
     # controller, eqs (22)-(30)
     "k_P": ("1/s^2", "pos"),
     "k_V": ("1/s", "pos"),
@@ -220,6 +220,9 @@ def _check(name: str, arr: np.ndarray) -> None:
     if rule == "pos" and not np.all(arr > 0):
         why = " (eq 53 divides by it)" if name == "k_c" else ""
         raise InputError(f"Params.{name} [{unit}] must be > 0{why}, got {arr}.")
+    if rule == "length" and not np.all(arr >= MIN_LENGTH):
+        raise InputError(f"Params.{name} [{unit}] must be >= {MIN_LENGTH:g} m (below, the surface's slope h / {name} "
+                         f"overflows), got {arr}.")
     if rule == "nonneg" and not np.all(arr >= 0):
         raise InputError(f"Params.{name} [{unit}] must be >= 0, got {arr}.")
     if rule == "gt-1" and not np.all(arr > -1):
@@ -235,6 +238,11 @@ def with_fields(p: Params, **fields) -> Params:
         object.__setattr__(q, k, fields.get(k, getattr(p, k)))
     object.__setattr__(q, "profile", p.profile)
     return q
+
+
+# the shortest edge or defect length taken: a nanometre (the slope of a 1 cm defect over it is
+# 1e7, far from overflow; at 1e-300 m it is inf and the run NaN)
+MIN_LENGTH = 1e-9
 
 
 def check_values(p: Params, **fields) -> None:

@@ -145,6 +145,31 @@ def checkpoint_mode(checkpoint) -> str:
     return checkpoint
 
 
+# A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
+DIVERGENCE_LIMIT = 1e8
+
+
+def check_scale(p: Params, model: str) -> None:
+    """Refuse (concrete values) a problem whose own scale reaches the divergence check: a run
+    whose states pass ``DIVERGENCE_LIMIT`` is flagged diverged and NaN'd, so a press depth,
+    a defect, a smoothed contact force or (full model) a force rate within a hundredth of it
+    would be reported as a divergence that is not one."""
+    def value(v):
+        return float(np.max(np.abs(np.asarray(v)))) if is_concrete(v) else 0.0
+
+    with np.errstate(all="ignore"):
+        known = all(is_concrete(v) for v in (p.F_end, p.k_e, p.k_e_error))
+        depth = value(np.asarray(p.F_end) / (np.asarray(p.k_e) * (1.0 + np.asarray(p.k_e_error)))) if known else 0.0
+        scales = [("the press depth |F_end| / k_e_hat", depth, "m"), ("|h|", value(p.h), "m"),
+                  ("the smoothed contact force eps_contact k_e", value(p.eps_contact) * value(p.k_e), "N")]
+        if model == "full":
+            scales.append(("the force rate |F_end| w_f", value(p.F_end) * value(p.w_f), "N/s"))
+    for what, v, unit in scales:
+        if not v < 0.01 * DIVERGENCE_LIMIT:
+            raise InputError(f"{what} = {v:.3g} {unit} is within a hundredth of the divergence check ({DIVERGENCE_LIMIT:g} "
+                             "in SI units), which would report the run diverged: scale the problem down.")
+
+
 def warn_reduced_limits(p: Params, model: str) -> None:
     """Warn when the reduced model is asked for what it leaves out: an arm model error (it has no
     arm), or an underestimated stiffness (it shows the slow manifold only, while the fast mode

@@ -24,6 +24,8 @@ from ._integrators import INTEGRATORS, staged
 from ._params import Params
 from ._planning import (
     CHECKPOINTS,
+    DIVERGENCE_LIMIT,
+    check_scale,
     check_unbatched,
     checkpoint_mode,
     plan_steps,
@@ -32,9 +34,6 @@ from ._planning import (
     warn_reduced_limits,
 )
 from ._workspace import check_workspace, workspace_known
-
-# A state component beyond this (SI units: m, m/s, rad, rad/s, N, N/s) counts as diverged.
-DIVERGENCE_LIMIT = 1e8
 
 
 class Rollout(NamedTuple):
@@ -322,6 +321,7 @@ def simulate(
         t_final, n_steps, save_every, n_seg = plan_steps(t_final, dt, save_every)
         sampling = _board.plan(params, model, dt, t_final, board, key)
         warn_reduced_limits(params, model)
+        check_scale(params, model)
         check_memory(rollout_bytes(model, n_seg + 1), "the saved samples", "save fewer samples (save_every)")
         if model == "full" and workspace_known(params):  # (a vmap over gains keeps the path concrete)
             check_workspace(params, t_final)

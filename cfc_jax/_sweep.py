@@ -32,7 +32,7 @@ from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
 from ._metrics import BOOL_METRICS, METRIC_UNITS, rollout_metrics
 from ._params import ARRAY_FIELDS, UNITS, Params, check_values, from_leaves, suggest
-from ._planning import MAX_STEPS, auto_dt, plan_steps
+from ._planning import MAX_STEPS, auto_dt, check_scale, plan_steps
 from ._stability import max_stable_dts
 from ._workspace import check_workspace
 
@@ -148,6 +148,7 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64, s
         # values validated by _grid_axes already: no Params construction per combination
         vals = dict(base, **{n: np.asarray(axes[n][i]) for n, i in zip(names, idx)})
         ps.append(from_leaves(params.profile, [vals[k] for k in ARRAY_FIELDS]))
+        check_scale(ps[-1], model)
         if model == "full":
             check_workspace(ps[-1], t_final)
     bounds = max_stable_dts(ps, model, integrator, t_final, sampled)  # one bisection for all

@@ -76,12 +76,13 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
     if isinstance(batch_dims, str):  # one name, not its letters
         batch_dims = (batch_dims,)
     batch_dims = tuple(batch_dims)
-    taken = {"t", "joint", "axis"}
+    # its own dimensions and its variables' names (a dimension named "xi" would turn xi into a coordinate)
+    taken = {"t", "joint", "axis", *r._fields}
     if any(not isinstance(d, str) or not d for d in batch_dims):
         raise InputError(f"batch_dims must be names (strings), got {batch_dims!r}.")
     if len(set(batch_dims)) != len(batch_dims) or taken & set(batch_dims):
         raise InputError(f"batch_dims={batch_dims!r} must be distinct names other than {sorted(taken)} "
-                         "(the rollout's own dimensions).")
+                         "(the rollout's own dimensions and variables).")
     if len(batch_dims) != nb:
         raise InputError(f"this rollout has {nb} batch axes (t has shape {t.shape}); got batch_dims={batch_dims}.")
     if nb and np.ptp(t.reshape(-1, t.shape[-1]), axis=0).max() > 0:
@@ -100,10 +101,14 @@ def rollout_to_xarray(r, batch_dims=None, coords=None):
     if "q" in data:
         cs["joint"] = ("joint", np.array([1, 2]))
         cs["axis"] = ("axis", np.array(["tau", "n"]))
+    if coords is not None and not isinstance(coords, dict):
+        raise InputError(f"coords must be a dict {{batch dimension: values}}, got {type(coords).__name__}.")
     for d, vals in (coords or {}).items():
         if d not in batch_dims:
             raise InputError(f"coords names {d!r}, which is not one of the batch dimensions {batch_dims}.")
         vals = np.asarray(vals)
+        if vals.dtype.kind in "cbOV":  # labels may be numbers or strings, not complex, boolean or objects
+            raise InputError(f"coords[{d!r}] must hold real numbers or strings, got an array of {vals.dtype}.")
         size = t.shape[batch_dims.index(d)]
         if vals.shape != (size,):
             raise InputError(f"coords[{d!r}] must hold {size} values (the length of batch dimension {d!r}), "

@@ -194,7 +194,10 @@ def plan(p: Params, model: str, dt: float, t_final: float, board: Board = CONTIN
     board = as_board(board)
     delay = whole_number("delay (in sensor periods)", board.delay, 0)
     if key is not None and not is_key(key):
-        raise InputError(f"key must be one jax.random key (jax.random.key(0)), got {key!r}.")
+        shape = getattr(key, "shape", None)
+        got = f"an array of shape {shape}" if shape is not None else repr(key)
+        raise InputError(f"key must be one jax.random key (jax.random.key(0); for several, vmap over "
+                         f"jax.random.split(key, n)), got {got}.")
     if not board.sampled:
         if delay:
             raise InputError("delay counts sensor periods: give sensor_period (e.g. sensor_period=1e-4) with it.")

@@ -236,7 +236,14 @@ def _check_keys(keys):
     """``((K, n) uint32 key data, the key implementation's name)``, or ``(None, None)``."""
     if keys is None:
         return None, None
-    impl, a = _board.key_parts(keys) if hasattr(keys, "dtype") else ("threefry2x32", np.asarray(keys))
+    if isinstance(keys, (list, tuple)) and keys and all(_board.is_key(k) and hasattr(k, "dtype") and
+                                                       jax.dtypes.issubdtype(k.dtype, jax.dtypes.prng_key) for k in keys):
+        keys = jnp.stack(keys)  # a list of typed keys, as one array of them
+    try:
+        impl, a = _board.key_parts(keys) if hasattr(keys, "dtype") else ("threefry2x32", np.asarray(keys))
+    except (TypeError, ValueError):
+        raise InputError("keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
+                         f"got {type(keys).__name__}.") from None
     if a.dtype != np.uint32 or a.ndim != 2 or a.shape[0] < 1 or (impl == "threefry2x32" and a.shape[1] != 2):
         raise InputError(f"keys must be (K,) jax.random keys, e.g. jax.random.split(jax.random.key(0), 8), "
                          f"got an array of {a.dtype} {a.shape}.")

@@ -204,9 +204,7 @@ class Params:
 
     def replace(self, **fields) -> Params:
         """A copy with ``fields`` changed (validated like the constructor)."""
-        unknown = [k for k in fields if k not in FIELDS]
-        if unknown:
-            raise InputError(f"Params has no field {unknown[0]!r}." + suggest(unknown[0], FIELDS))
+        check_field_names(fields)
         return dataclasses.replace(self, **fields)
 
     def as_dict(self) -> dict[str, Any]:
@@ -260,6 +258,13 @@ def _check_joint(p: Params) -> None:
     if all(is_concrete(v) for v in (a1, a2, a3)):
         if not np.all(np.asarray(a1) * np.asarray(a3) > np.asarray(a2) ** 2):
             raise InputError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
+
+
+def check_field_names(fields) -> None:
+    """Refuse a name that is not a ``Params`` field, suggesting the closest."""
+    unknown = [k for k in fields if k not in FIELDS]
+    if unknown:
+        raise InputError(f"Params has no field {unknown[0]!r}." + suggest(unknown[0], FIELDS))
 
 
 def check_params(p, what: str) -> None:
@@ -330,6 +335,7 @@ def paper_params(**overrides) -> Params:
     filter ``w_f = 2000 rad/s``, ``zeta_f = 1`` (critically damped; the paper asks for
     a filter but gives none), ``L_defect = 0.05`` m (unused by the step profile).
     """
+    check_field_names(overrides)
     return Params(**overrides)
 
 
@@ -342,6 +348,7 @@ def case_study_params(**overrides) -> Params:
     """
     base = dict(k_k=500.0, k_c=50.0)
     base.update(overrides)
+    check_field_names(overrides)
     return Params(**base)
 
 

@@ -393,3 +393,50 @@ def test_rule5_zero_start_gains_are_refused_not_taken_to_the_log(ns):
                  "pareto_front(P.replace(k_k=0.0), [1.0], steps=1, t_final=0.05)",
                  "optimize_gains(P.replace(k_FV=0.0), C, gains=('k_FV',), steps=1, t_final=0.05)"):
         refused(ns, expr, "log")
+
+
+def test_rule3_no_twin_where_the_closed_forms_do_not_hold():
+    """Smooth contact (the closed forms are of exact contact), a loop without a finite rest
+    point (k_k = 0 pulled off the surface), and a horizon far past the path's end."""
+    p = cfc_jax.paper_params()
+    smooth = cfc_jax.twin(p.replace(eps_contact=0.005), "reduced", 10.0)
+    assert bool(smooth.at_rest) and not bool(smooth.exact) and not bool(smooth.holds)
+    drift = cfc_jax.twin(cfc_jax.case_study_params(k_k=0.0, F_end=10.0), "reduced", 10.0)
+    assert not bool(drift.at_rest) and float(drift.F_bias) == 0.0
+    far = cfc_jax.twin(p, "full", 1e17)
+    assert float(far.h_end) == float(cfc_jax.twin(p, "full", 100.0).h_end) == pytest.approx(float(p.h))
+    res = cfc_jax.sweep(p, {"eps_contact": [0.0, 0.005]}, t_final=10.0, progress=False)
+    assert res.closed_form["exact"].tolist() == [True, False]
+    assert np.isfinite(res.closed_form["F_err_ss"][0]) and np.isnan(res.closed_form["F_err_ss"][1])
+
+
+def test_rule4_a_store_is_resumed_only_by_the_same_grid_in_the_same_order(tmp_path):
+    p, out = cfc_jax.paper_params(), str(tmp_path / "s")
+    first = cfc_jax.sweep(p, {"k_k": [1e3, 2e3], "k_c": [400.0, 500.0, 600.0]}, t_final=0.05, out=out, progress=False)
+    with pytest.raises(InputError, match="axis_order"):
+        cfc_jax.sweep(p, {"k_c": [400.0, 500.0, 600.0], "k_k": [1e3, 2e3]}, t_final=0.05, out=out, progress=False)
+    again = cfc_jax.sweep(p, {"k_k": (1e3, 2e3), "k_c": np.array([400.0, 500.0, 600.0])}, t_final=0.05, out=out,
+                          progress=False)
+    assert again.info["computed"] == 0
+    np.testing.assert_array_equal(first.xi_ss, again.xi_ss)
+
+
+def test_rule4_a_chunked_sweep_resumes_from_its_own_scenario_file(capsys, tmp_path):
+    from cfc_jax.cli import main
+
+    out = tmp_path / "o"
+    args = ["--grid", "k_k=1000:3000:40", "--set", "t_final=0.05", "--quiet", "--json"]
+    assert main(["sweep", *args, "--chunk-size", "16", "--out", str(out)]) == 0
+    for f in ("summary.json", "sweep/result.npz"):
+        os.remove(out / f)
+    chunks = sorted((out / "sweep" / "chunks").iterdir())
+    os.remove(chunks[-1])
+    capsys.readouterr()
+    assert main(["sweep", "--config", str(out / "scenario.toml"), "--quiet", "--json", "--out", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out)["computed"] == 40 - 16 * (len(chunks) - 1)
+
+
+def test_rule5_a_cost_that_is_not_finite_stops_the_optimization_with_a_warning(ns):
+    with pytest.warns(cfc_jax.CfcWarning, match="non-finite"):
+        res = cfc_jax.optimize_gains(ns["Q"], lambda r: jnp.nan * jnp.sum(r.xi), steps=2, t_final=0.05)
+    assert res.info["stopped"] is not None and "non-finite" in res.info["stopped"]

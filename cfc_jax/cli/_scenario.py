@@ -187,8 +187,8 @@ def resolve(raw: dict) -> dict:
             elif typ is int:
                 if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                     raise ScenarioError(f"{k} must be a whole number >= 0, got {v!r}.")
-                if k == "seed" and v >= 2**63:  # (jax.random.key takes a signed 64-bit seed)
-                    raise ScenarioError(f"seed must be below 2**63, got {v!r}.")
+                if v >= 2**63:  # (TOML's integers, and jax.random.key's seed, are signed 64-bit)
+                    raise ScenarioError(f"{k} must be below 2**63, got {v!r}.")
             elif not isinstance(v, str):
                 raise ScenarioError(f"{k} must be a string, got {v!r}.")
             scenario[k] = v

@@ -353,19 +353,20 @@ def test_rule5_the_force_filter_over_a_period_is_finite_and_exact_for_every_lega
     w = 2000.0
     zetas = [1e-3, 0.2, 0.999, 1 - 1e-7, 1.0, 1 + 1e-7, 1.001, 3.0, 50.0, 1e4]
     periods = np.logspace(-8, 4, 25) / w
-    for z in zetas:
-        p = cfc_jax.paper_params(w_f=w, zeta_f=z)
-        for T in periods:
-            Phi, Gam = (np.asarray(v) for v in estimator_matrices(p, T))
-            Phi2, Gam2 = (np.asarray(v) for v in estimator_matrices(p, 2 * T))
-            assert np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam)), (z, T)
-            scale = np.abs(Phi2).max() + 1e-300
-            np.testing.assert_allclose(Phi @ Phi, Phi2, rtol=0, atol=1e-11 * scale + 1e-300)
-            np.testing.assert_allclose(Phi @ Gam + Gam, Gam2, rtol=0, atol=1e-11 * (np.abs(Gam2).max() + 1e-300))
-            if w * T <= 20 and z * w * T <= 20:
-                E, G = _filter_expm(w, z, T)
-                np.testing.assert_allclose(Phi, E, rtol=0, atol=1e-11 * (np.abs(E).max() + 1e-300))
-                np.testing.assert_allclose(Gam, G, rtol=0, atol=1e-11 * (np.abs(G).max() + 1e-300))
+    Z, TT = (a.ravel() for a in np.meshgrid(zetas, periods, indexing="ij"))
+    base = cfc_jax.paper_params(w_f=w)
+    filt = jax.jit(jax.vmap(lambda z, T: estimator_matrices(base.replace(zeta_f=z), T)))
+    one, two = (filt(jnp.asarray(Z), s * jnp.asarray(TT)) for s in (1.0, 2.0))
+    for i, (z, T) in enumerate(zip(Z, TT)):
+        Phi, Gam, Phi2, Gam2 = (np.asarray(a[i]) for a in (*one, *two))
+        assert np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam)), (z, T)
+        scale = np.abs(Phi2).max() + 1e-300
+        np.testing.assert_allclose(Phi @ Phi, Phi2, rtol=0, atol=1e-11 * scale + 1e-300)
+        np.testing.assert_allclose(Phi @ Gam + Gam, Gam2, rtol=0, atol=1e-11 * (np.abs(Gam2).max() + 1e-300))
+        if w * T <= 20 and z * w * T <= 20:
+            E, G = _filter_expm(w, z, T)
+            np.testing.assert_allclose(Phi, E, rtol=0, atol=1e-11 * (np.abs(E).max() + 1e-300))
+            np.testing.assert_allclose(Gam, G, rtol=0, atol=1e-11 * (np.abs(G).max() + 1e-300))
     T = 1e-4
     crit = np.asarray(estimator_matrices(cfc_jax.paper_params(w_f=w, zeta_f=1.0), T)[0])
     for z in (1 - 1e-9, 1 + 1e-9):

@@ -122,8 +122,10 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
     arm mismatch.
     """
-    real_dtype("c_tau_d", c_tau_d)
-    real_dtype("c_n", c_n)
+    for name, v in (("c_tau_d", c_tau_d), ("c_n", c_n)):
+        real_dtype(name, v)
+        if is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
+            raise InputError(f"{name} must be finite, got {v!r}.")
     return _rest_bias(p, c_tau_d, c_n, whole_number("iterations", iterations, minimum=0))
 
 
@@ -344,10 +346,7 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     """
     check_choice("model", model, ("reduced", "full"))
     t_final = seconds("t_final", t_final)
-    # the path is still (to e^-40) from 40 / w_tau after its last corner: evaluated there, the
-    # sum of its four softplus terms does not cancel to nothing at a huge t_final
-    t_end = jnp.minimum(t_final, jnp.maximum(jnp.maximum(p.t_c1, p.t_c2), jnp.maximum(p.t_c3, p.t_c4)) + 40.0 / p.w_tau)
-    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_end, jnp.result_type(float)))
+    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)
     F_bias = jnp.zeros_like(ss.xi)

@@ -19,7 +19,7 @@ from . import _closed_loop, _compile
 from ._checks import InputError, check_choice, real_dtype, real_number, whole_number
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
-from ._params import Params, check_one_set, check_params
+from ._params import Params, check_one_set
 from ._rollout import Rollout, healthy, start_flags, system
 
 # ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
@@ -303,7 +303,7 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     """
     if not isinstance(rollout, Rollout):
         raise InputError(f"settled takes a cfc_jax.Rollout (what simulate returns), got {type(rollout).__name__}.")
-    check_params(params, "settled")
+    check_one_set(params, "settled", "give the parameters of the one run")
     window, rtol = real_number("window", window), real_number("rtol", rtol)
     if not (0 < window <= 1 and rtol > 0 and np.isfinite(rtol)):
         raise InputError(f"settled: window must be in (0, 1] (a share of the run) and rtol a finite number > 0, "

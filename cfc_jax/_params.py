@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import Any
 
 import jax
@@ -189,7 +190,12 @@ class Params:
                     raise InputError(f"Params.{name} is an empty array; give a number or a non-empty array.")
                 _check(name, arr)
                 with jax.ensure_compile_time_eval():  # a value stays a value inside a caller's jit
-                    value = jnp.asarray(value, dtype=jnp.result_type(float))
+                    with np.errstate(over="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore")  # (the overflow is refused next)
+                        value = jnp.asarray(arr, dtype=jnp.result_type(float))
+                if not np.all(np.isfinite(np.asarray(value))):
+                    raise InputError(f"Params.{name} = {arr.max() if arr.ndim else arr:g} overflows {value.dtype} (the "
+                                     "precision JAX computes in: jax_enable_x64 for float64).")
             object.__setattr__(self, name, value)
         shapes = {k: np.shape(getattr(self, k)) for k in ARRAY_FIELDS}
         try:

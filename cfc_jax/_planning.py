@@ -166,7 +166,7 @@ def check_scale(p: Params, model: str) -> None:
             scales.append(("the force rate |F_end| w_f", value(p.F_end) * value(p.w_f), "N/s"))
     for what, v, unit in scales:
         if not v < 0.01 * DIVERGENCE_LIMIT:
-            raise InputError(f"{what} = {v:.3g} {unit} is within a hundredth of the divergence check ({DIVERGENCE_LIMIT:g} "
+            raise InputError(f"{what} = {v:.3g} {unit} reaches a hundredth of the divergence check ({DIVERGENCE_LIMIT:g} "
                              "in SI units), which would report the run diverged: scale the problem down.")
 
 

@@ -63,6 +63,15 @@ def _path_mass(p: Params, ts):
             damping)
 
 
+def _roots(coefficients) -> np.ndarray:
+    """``np.roots``, refusing coefficients beyond double precision (a payload or a w_f of 1e300)."""
+    c = np.asarray(coefficients, dtype=float)
+    if not np.all(np.isfinite(c)):
+        raise InputError(f"the linearized loop's coefficients overflow ({c.tolist()}): the parameters are beyond "
+                         "what double precision can hold together.")
+    return np.roots(c)
+
+
 def _np(x):
     return np.asarray(x, dtype=float)
 
@@ -81,7 +90,8 @@ def modes(p: Params, model: str, t_final: float = 10.0, sampled: bool = False) -
     with jax.ensure_compile_time_eval():  # values also under a caller's jit (parameters closed over)
         if model == "full":
             check_workspace(p, t_final)
-        return _modes(p, model, t_final, sampled)
+        with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is refused by _roots)
+            return _modes(p, model, t_final, sampled)
 
 
 def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[complex, str]]:
@@ -100,10 +110,10 @@ def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[c
 
     if sampled:
         for m, b in ends(with_damping=True):
-            for r in np.roots([m, b, k_e]):
+            for r in _roots([m, b, k_e]):
                 out.append((complex(r), f"arm on the surface, torques held, m = {m:.3g} kg, joint friction {b:.3g} kg/s"))
         return out
-    for r in np.roots([1.0, k_V, k_P]):
+    for r in _roots([1.0, k_V, k_P]):
         out.append((complex(r), "tangential error (eq 39)"))
     K = k_FP * k_e + k_k
     if model == "reduced":
@@ -120,11 +130,11 @@ def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[c
     for m, m_h in ends():
         quartic = [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c + w**2 * (m - ratio * m_h),
                    (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
-        for r in np.roots(quartic):
+        for r in _roots(quartic):
             out.append((complex(r), f"normal, in contact, force filter, m = {m:.3g} kg"))
-        for r in np.roots([m, k_c, k_k]):
+        for r in _roots([m, k_c, k_k]):
             out.append((complex(r), f"normal, off contact, m = {m:.3g} kg"))
-    for r in np.roots([1.0, 2 * z * w, w**2]):
+    for r in _roots([1.0, 2 * z * w, w**2]):
         out.append((complex(r), "force filter"))
     return out
 

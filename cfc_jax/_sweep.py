@@ -291,7 +291,7 @@ def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: floa
     check_choice("model", model, _closed_loop.MODELS)
     check_choice("integrator", integrator, INTEGRATORS)
     check_stability = flag("check_stability", check_stability)
-    n_save = whole_number("n_save", n_save, 1)
+    n_save = whole_number("n_save", n_save, 1, integral_floats=True)
     board = _board.as_board(board)
     dt = None if dt is None else seconds("dt", dt, " or None")
     t_final = seconds("t_final", t_final)

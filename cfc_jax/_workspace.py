@@ -41,6 +41,9 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
         raise InputError(f"min_sin must be in [0, 1) (|sin(q2 - q1)| of the most folded or stretched arm allowed), "
                          f"got {min_sin!r}.")
     check_one_set(p, "check_workspace", "call it once per set")
+    if not workspace_known(p):
+        raise InputError("check_workspace computes with NumPy and needs the path's fields (c0, v_max, t_c1..t_c4, "
+                         "the surface, F_end, k_e, l1, l2) concrete, not traced: call it outside jit, vmap or grad.")
     ts = np.linspace(0.0, seconds("t_final", t_final), 257)
     # the path's fields alone (the others may be traced: a vmap or grad over the gains)
     path = from_leaves(p.profile, [getattr(p, k) if k in PATH_FIELDS else 1.0 for k in ARRAY_FIELDS])

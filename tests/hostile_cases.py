@@ -212,6 +212,14 @@ CLI_REFUSALS = [
     (["sweep", "--grid", "k_k=1,2", "--chunk-size", "100000000000000000000"], ["chunk_size", "2**63"]),
     (["sweep", "--grid", "k_k=1,2", "--devices", "100000"], ["devices"]),
     (["simulate", "--config", "/dev/zero"], ["not a regular file"]),
+    (["simulate", "--set", "model=reduced", "--set", "model=full"], ["given twice"]),
+    (["simulate", "--set", "eps_contact=1e300", "--set", "t_final=0.05"], ["divergence check"]),
+    (["simulate", "--set", "model=reduced", "--set", "F_end=-1e12"], ["divergence check"]),
+    (["simulate", "--set", "model=full", "--set", "payload=1e300", "--set", "t_final=0.05"], ["overflow"]),
+    # (in a fresh process: "Params.k_k = 1e+39 overflows float32"; in the suite's, which started in
+    # float64, the step count it would take)
+    (["simulate", "--float32", "--set", "k_k=1e39", "--set", "model=reduced", "--set", "t_final=0.05"],
+     ["simulate: error"]),
     (["optimize", "--set", "model=full", "--set", "sensor_period=1e-4", "--set", "sigma_F=0.1",
       "--set", "optimize.n_keys=1000000000000", "--set", "t_final=0.05"], ["n_keys"]),
     # refusals before any write: every scenario diverges, the horizon holds no sample
@@ -360,6 +368,12 @@ API_REFUSALS = [
      "workspace"),
     ("jax.vmap(lambda k: simulate(P.replace(k_k=k, c0=0.001), 'full', t_final=0.05))(jnp.array([1e3, 2e3]))",
      "singular"),
+    # a third pass, of the second's neighbours
+    ("simulate(P.replace(payload=1e300), 'full', t_final=0.05)", "overflow"),
+    ("max_stable_dt(P.replace(w_f=1e300), 'full')", "overflow"),
+    ("jax.vmap(lambda c: check_workspace(P.replace(c0=c), 1.0))(jnp.array([0.22, 0.5]))", "concrete"),
+    ("settled(R, Q.replace(F_end=np.array([-10.0, -1000.0])))", "batched"),
+    ("rest_bias(P, float('nan'), 0.0)", "c_tau_d"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -441,3 +441,11 @@ def test_rule5_a_cost_that_is_not_finite_stops_the_optimization_with_a_warning(n
     with pytest.warns(cfc_jax.CfcWarning, match="non-finite"):
         res = cfc_jax.optimize_gains(ns["Q"], lambda r: jnp.nan * jnp.sum(r.xi), steps=2, t_final=0.05)
     assert res.info["stopped"] is not None and "non-finite" in res.info["stopped"]
+
+
+def test_rule3_the_path_is_where_it_ends_at_any_time():
+    p = cfc_jax.paper_params()
+    end = float(cfc_jax.desired_tangential(p, 100.0)[0])
+    assert end == pytest.approx(float(p.c0) + float(p.v_max) * (float(p.t_c2) - float(p.t_c1)), rel=1e-9)
+    for t in (1e6, 1e15, 1e17, 1e300):
+        assert float(cfc_jax.desired_tangential(p, t)[0]) == end

@@ -23,7 +23,7 @@ from .._costs import tracking_cost
 from .._io import atomic_write, check_folder, code_version, package_version, version_text
 from .._metrics import settled
 from .._optimize import check_start, optimize_gains, plan_optimize
-from .._planning import plan_steps, resolve_dt, rollout_bytes
+from .._planning import check_scale, plan_steps, resolve_dt, rollout_bytes
 from .._processes import coordinator_address, start_processes
 from .._rollout import simulate
 from .._sweep import plan_everywhere, sweep
@@ -36,6 +36,10 @@ from ._scenario import apply_set, board_settings, build_params, load_toml, resol
 def scenario_from_args(args):
     """``(raw, resolved)`` scenario from ``--config``, ``--set`` and ``--grid``."""
     raw = load_toml(args.config) if getattr(args, "config", None) else {}
+    names = [a.split("=", 1)[0].strip() for a in getattr(args, "set", [])]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise UsageError(f"--set {twice[0]} is given twice; give each name once (a --set overrides --config).")
     for a in getattr(args, "set", []):
         apply_set(raw, a)
     given = set()
@@ -134,6 +138,7 @@ def _precheck_simulate(p, scenario, model: str) -> None:
     t_final, n_steps, _, _ = plan_steps(scenario["t_final"], dt, 1)
     plan_board(q, model, dt, t_final, board, settings.get("key"))
     check_memory(rollout_bytes("full", n_steps + 1), "the saved samples", "use a larger dt or a shorter t_final")
+    check_scale(q, model)
     if model == "full":
         check_workspace(p, scenario["t_final"])
 

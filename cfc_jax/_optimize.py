@@ -34,7 +34,7 @@ import optax
 
 from . import _board, _compile
 from ._board import Board
-from ._checks import InputError, check_choice, flag, real_array, real_number, seconds, whole_number
+from ._checks import InputError, check_choice, flag, is_concrete, real_array, real_number, seconds, whole_number
 from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
@@ -301,7 +301,11 @@ def _fingerprint(fn) -> str:
     code = getattr(fn, "__code__", None)
     if code is None:
         return f"{type(fn).__module__}.{type(fn).__qualname__}"
-    h = hashlib.sha256(code.co_code + repr((code.co_consts, code.co_names)).encode()).hexdigest()[:16]
+    # the values it closes over and its defaults too: the same lambda with another weight is
+    # another cost
+    bound = [getattr(c, "cell_contents", None) for c in (getattr(fn, "__closure__", None) or ())]
+    extra = repr((code.co_consts, code.co_names, bound, getattr(fn, "__defaults__", None)))
+    h = hashlib.sha256(code.co_code + extra.encode()).hexdigest()[:16]
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}:{h}"
 
 
@@ -503,6 +507,9 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     bounds = _check_bounds(bounds, gains)
     board = _board.as_board(board)
     t_final = seconds("t_final", t_final)
+    if model == "reduced" and isinstance(cost, TrackingCost) and is_concrete(cost.w_u) and float(cost.w_u) > 0:
+        warnings.warn("tracking_cost's w_u weighs U_F, which is 0 in the reduced model (U_n = U_v, exact "
+                      "cancellation): it changes nothing there (model='full' has it).", CfcWarning, stacklevel=3)
     dt = resolve_dt(params, model, "rk4", t_final, dt, False, _board.asks_for_board(model, board))
     t_final, _, save_every, n_seg = plan_steps(t_final, dt, save_every)
     _check_window(cost, t_final, dt, save_every, n_seg)

@@ -121,6 +121,9 @@ def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
         raise InputError(f"t_final / dt = {steps:.3g} steps exceeds the {MAX_STEPS:,} steps one run can take "
                          f"(and would take hours); use a larger dt or a shorter t_final.")
     n_steps = max(1, int(round(steps)))
+    if abs(n_steps - steps) > 0.01 * steps:
+        raise InputError(f"t_final={t_final:g} s is {steps:.4g} steps of dt={dt:g} s: a whole number of steps would "
+                         f"cut or stretch it by more than 1 % (to {n_steps * dt:g} s); give a t_final that dt divides.")
     save_every = whole_number("save_every", 1 if save_every is None else save_every, 1, integral_floats=True)
     if save_every > n_steps:
         raise InputError(f"save_every={save_every} is more than the run's {n_steps} steps "

@@ -627,6 +627,8 @@ def _closed_form_grid(plan: SweepPlan) -> dict:
 
     out = dict(
         xi_ss=steady(ss.xi), F_err_ss=steady(ss.F_err), F_en_ss=steady(ss.F_en), tau=steady(ss.tau),
-        in_contact=ss.in_contact, xi_dot_max=peak_rate(p), at_rest=tw.at_rest, exact=tw.exact,
+        # peak_rate is the rate past a step's sharp edge in exact contact: no twin otherwise
+        in_contact=ss.in_contact, xi_dot_max=jnp.where(tw.exact & (params.profile == "step"), peak_rate(p), jnp.nan),
+        at_rest=tw.at_rest, exact=tw.exact,
     )
     return {k: np.broadcast_to(np.asarray(v), plan.shape).copy() for k, v in out.items()}

@@ -387,8 +387,8 @@ def sweep_cmd(args, raw, scenario) -> dict:
         at = ", ".join(f"{k}={v:.4g}" for k, v in largest["at"].items())
         dev_line = f"  largest |xi_ss - closed form| over the settled runs = {largest['value']:.3g} m at {at}"
         if no_twin:
-            dev_line += (f" ({no_twin} combination(s) end where the surface still moves under the tool: no steady "
-                         "state, left out)")
+            dev_line += (f" ({no_twin} combination(s) without a steady twin, left out: the surface still moves under "
+                         "the tool at the end, no finite rest point, or smooth contact)")
     lines = [f"cfc_jax sweep: {summary['n_combinations']} combinations ({' x '.join(str(len(v)) for v in grid.values())}"
              f" over {', '.join(names)}), {summary['computed']} computed now, {summary['wall_s']:.2f} s, "
              f"dt = {summary['dt']:g} s",

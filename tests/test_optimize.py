@@ -177,10 +177,13 @@ def test_optimize_gains_with_a_diverging_scenario_and_a_control_effort_cost():
     # L-BFGS, w_u > 0, one scenario beyond the stability bound, on the reduced model:
     # k_FP = 1e4 puts the in-contact mode at -3.2e4 1/s, beyond dt = 1e-3 s. The gains must
     # stay finite (the diverged scenario's NaN must not reach k_k).
-    with pytest.warns(RuntimeWarning, match="set aside"):
+    # (w_u weighs U_F, which is 0 in the reduced model: warned of, and harmless here)
+    with pytest.warns(RuntimeWarning) as record:
         res = cfc_jax.optimize_gains(cfc_jax.paper_params(k_k=5000.0, k_c=300.0, profile="uniform", h=-0.003),
                                      cfc_jax.tracking_cost(1, 1e6, w_u=1e-3), scenarios=dict(k_FP=[1.0, 1e4]),
                                      t_final=0.5, dt=1e-3, steps=3, progress=False)
+    said = [str(w.message) for w in record]
+    assert any("set aside" in m for m in said) and any("changes nothing" in m for m in said), said
     assert all(np.isfinite(v) and v > 0 for v in res.gains.values())
     assert np.isfinite(res.loss) and np.isfinite(res.grad_norm)
     # the stiff scenario does not diverge: it bounces on and off the surface, bounded,

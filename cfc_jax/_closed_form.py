@@ -346,6 +346,12 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     """
     check_choice("model", model, ("reduced", "full"))
     t_final = seconds("t_final", t_final)
+    with jax.ensure_compile_time_eval():
+        corners = (p.t_c1, p.t_c2, p.t_c3, p.t_c4, p.w_tau)
+        if all(is_concrete(v) and np.ndim(v) == 0 for v in corners):
+            # past its last corner the path is still (to e^-40): evaluated there, also under a
+            # caller's jit, its four softplus terms do not cancel at a huge t_final
+            t_final = min(t_final, max(float(v) for v in corners[:4]) + 40.0 / float(p.w_tau))
     x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)

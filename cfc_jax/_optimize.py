@@ -297,10 +297,19 @@ def _check_bounds(bounds, gains) -> dict:
 
 
 def _fingerprint(fn) -> str:
-    """Stable across processes: module, name and compiled code of a function (not its address)."""
+    """Stable across processes: module, name and compiled code of a function (not its address),
+    with what it is bound to (a ``functools.partial``'s function and arguments, a callable
+    object's attributes)."""
+    if isinstance(fn, functools.partial):
+        bound = repr((fn.args, sorted((fn.keywords or {}).items())))
+        return f"partial({_fingerprint(fn.func)}):{hashlib.sha256(bound.encode()).hexdigest()[:16]}"
     code = getattr(fn, "__code__", None)
     if code is None:
-        return f"{type(fn).__module__}.{type(fn).__qualname__}"
+        state = repr(sorted(vars(fn).items())) if hasattr(fn, "__dict__") else ""
+        call = getattr(type(fn), "__call__", None)
+        inner = _fingerprint(call) if getattr(call, "__code__", None) is not None else ""
+        h = hashlib.sha256((state + inner).encode()).hexdigest()[:16]
+        return f"{type(fn).__module__}.{type(fn).__qualname__}:{h}"
     # the values it closes over and its defaults too: the same lambda with another weight is
     # another cost
     bound = [getattr(c, "cell_contents", None) for c in (getattr(fn, "__closure__", None) or ())]
@@ -499,7 +508,7 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     compiling nothing: every refusal ``optimize_gains`` would make before its first step, as an
     ``InputError``. Scenarios beyond the stability bound at the start gains are set aside
     (with a warning); if all are, it is refused."""
-    gains = tuple(gains)
+    gains = (gains,) if isinstance(gains, str) else tuple(gains)  # one name, not its letters
     steps = _check_settings(gains, model, mode, aggregate, steps, cvar_alpha)
     check_unbatched(params, "optimize_gains")
     scenarios = _check_scenarios(params, scenarios, gains)

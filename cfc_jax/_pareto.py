@@ -109,7 +109,7 @@ def pareto_front(
     ``optimize_gains``' ``mode="auto"``; reverse mode beyond, storing what
     ``reverse_checkpoint`` chooses.
     """
-    gains = tuple(gains)
+    gains = (gains,) if isinstance(gains, str) else tuple(gains)  # one name, not its letters
     check_names(gains, "gains")
     check_choice("model", model, MODELS)
     check_unbatched(params, "pareto_front")

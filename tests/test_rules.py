@@ -443,9 +443,27 @@ def test_rule5_a_cost_that_is_not_finite_stops_the_optimization_with_a_warning(n
     assert res.info["stopped"] is not None and "non-finite" in res.info["stopped"]
 
 
+def test_rule4_a_checkpoint_is_keyed_on_what_the_cost_is_bound_to():
+    import functools
+
+    from cfc_jax._optimize import _fingerprint
+
+    def cost(r, w):
+        return w * jnp.mean(r.F_err**2)
+
+    w = 1.0
+    closing = lambda r: w * jnp.mean(r.F_err**2)  # noqa: E731
+    before = _fingerprint(closing)
+    w = 1000.0
+    assert _fingerprint(closing) != before
+    assert _fingerprint(functools.partial(cost, w=1.0)) != _fingerprint(functools.partial(cost, w=2.0))
+    assert _fingerprint(cfc_jax.tracking_cost(1.0)) != _fingerprint(cfc_jax.tracking_cost(2.0))
+
+
 def test_rule3_the_path_is_where_it_ends_at_any_time():
     p = cfc_jax.paper_params()
     end = float(cfc_jax.desired_tangential(p, 100.0)[0])
     assert end == pytest.approx(float(p.c0) + float(p.v_max) * (float(p.t_c2) - float(p.t_c1)), rel=1e-9)
     for t in (1e6, 1e15, 1e17, 1e300):
         assert float(cfc_jax.desired_tangential(p, t)[0]) == end
+    assert float(jax.jit(lambda: cfc_jax.twin(p, "reduced", 1e17).h_end)()) == float(p.h)

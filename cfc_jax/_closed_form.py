@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import TWO_LINK as arm
-from ._checks import InputError, check_choice, is_concrete, real_dtype, reals, seconds, whole_number
+from ._checks import InputError, check_choice, is_concrete, reals, seconds, whole_number
 from ._environment import surface_and_slope
 from ._params import Params, takes_params, xi_0
-from ._trajectory import desired_tangential
+from ._trajectory import desired_tangential, still_from
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
 # was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
@@ -109,6 +109,7 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
 
 
 @takes_params
+@reals("c_tau_d", "c_n", finite=True)
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
     desired position) and height ``c_n`` [m].
@@ -122,10 +123,6 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
     arm mismatch.
     """
-    for name, v in (("c_tau_d", c_tau_d), ("c_n", c_n)):
-        real_dtype(name, v)
-        if is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
-            raise InputError(f"{name} must be finite, got {v!r}.")
     return _rest_bias(p, c_tau_d, c_n, whole_number("iterations", iterations, minimum=0))
 
 
@@ -347,11 +344,10 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     check_choice("model", model, ("reduced", "full"))
     t_final = seconds("t_final", t_final)
     with jax.ensure_compile_time_eval():
-        corners = (p.t_c1, p.t_c2, p.t_c3, p.t_c4, p.w_tau)
-        if all(is_concrete(v) and np.ndim(v) == 0 for v in corners):
-            # past its last corner the path is still (to e^-40): evaluated there, also under a
-            # caller's jit, its four softplus terms do not cancel at a huge t_final
-            t_final = min(t_final, max(float(v) for v in corners[:4]) + 40.0 / float(p.w_tau))
+        if all(is_concrete(v) and np.ndim(v) == 0 for v in (p.t_c1, p.t_c2, p.t_c3, p.t_c4, p.w_tau)):
+            # where the path is still, also under a caller's jit (where t_final is traced once
+            # it is an array): its four softplus terms do not cancel at a huge t_final
+            t_final = min(t_final, float(still_from(p)))
     x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)

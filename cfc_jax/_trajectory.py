@@ -19,16 +19,20 @@ from ._checks import is_concrete, reals
 from ._params import Params, takes_params
 
 
+def still_from(p: Params):
+    """The time [s] from which the path of eq 77 is still to e^-40: 40 / w_tau after its last corner."""
+    return jnp.maximum(jnp.maximum(p.t_c1, p.t_c2), jnp.maximum(p.t_c3, p.t_c4)) + 40.0 / p.w_tau
+
+
 @takes_params
 @reals("t")
 def desired_tangential(p: Params, t):
     """``(c_tau_d [m], c_tau_d' [m/s], c_tau_d'' [m/s^2])`` at time ``t`` [s] (eq 77)."""
     if is_concrete(t):
-        # the path is still (to e^-40) from 40 / w_tau after its last corner: evaluated there, the
-        # sum of its four softplus terms does not cancel to nothing at a huge t (a run's traced
-        # t stays below MAX_STEPS steps, where the cancellation costs below 1e-9 m)
-        last = jnp.maximum(jnp.maximum(p.t_c1, p.t_c2), jnp.maximum(p.t_c3, p.t_c4)) + 40.0 / p.w_tau
-        t = jnp.minimum(t, last)
+        # evaluated where the path is still, the sum of its four softplus terms does not cancel
+        # to nothing at a huge t (a run's traced t stays below MAX_STEPS steps, where the
+        # cancellation costs below 1e-9 m)
+        t = jnp.minimum(t, still_from(p))
     pos = vel = acc = 0.0
     for t_c, sign in ((p.t_c1, 1.0), (p.t_c2, -1.0), (p.t_c4, 1.0), (p.t_c3, -1.0)):
         z = p.w_tau * (t - t_c)

@@ -1,17 +1,30 @@
+import gc
 import os
 import tempfile
 
+# Tracing makes many short-lived objects, and Python's cyclic collector, run every 700
+# allocations, took 14 % of the suite's tracing time (benchmarks/suite_compile.py: 3.49 -> 3.05 s
+# tracing a rollout and two gradients): the objects of the imports are set aside, and the
+# collector runs less often.
+gc.freeze()
+gc.set_threshold(50000, 20, 100)
+
 # The tests compile XLA:CPU programs with the loop emitters instead of the newer fusion
-# emitters, and LLVM at -O0 instead of -O3 (set before JAX starts; subprocesses inherit it).
-# Most of the suite's time is XLA compilation: the emitters take 40-50 % off each compile
-# (full-model rollout 1.3 -> 0.9 s, its gradient 3.8 -> 2.3 s, the board 2.3 -> 1.2 s; jax
-# 0.10.2); -O0 on top takes the cold suite on 2 cores from 228 s (the emitters alone) to 177 s, for
-# slower code in the few run-bound tests. -O3 contracts multiply-adds into FMAs, -O0 does not,
-# so the two round differently: what users run (the defaults) computes the same to round-off,
-# which tests/test_properties.py::test_the_tests_compiler_computes_what_users_get checks by
+# emitters, LLVM at -O0 instead of -O3, and no alias or invariant-load metadata in the LLVM IR
+# (set before JAX starts; subprocesses inherit it). Most of the suite's time is XLA compilation:
+# the emitters take 40-50 % off each compile (full-model rollout 1.3 -> 0.9 s, its gradient
+# 3.8 -> 2.3 s, the board 2.3 -> 1.2 s; jax 0.10.2); -O0 on top takes the cold suite on 2 cores
+# from 228 s (the emitters alone) to 177 s, for slower code in the few run-bound tests; the
+# metadata, which LLVM at -O0 hardly reads, costs another 10 % of each compile
+# (benchmarks/suite_compile.py: 4.64 -> 4.16 s for a rollout and two gradients). -O3 contracts
+# multiply-adds into FMAs, -O0 does not, so the two round differently: what users run (the
+# defaults) computes the same to round-off, which
+# tests/test_properties.py::test_the_tests_compiler_computes_what_users_get checks by
 # compiling programs both ways. CFC_JAX_TEST_DEFAULT_XLA=1 runs the suite with the defaults.
 # An XLA_FLAGS that names the emitters already is left as it is (the user's choice).
-TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+TEST_XLA_FLAG = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+                 " --xla_llvm_enable_alias_scope_metadata=false --xla_llvm_enable_noalias_metadata=false"
+                 " --xla_llvm_enable_invariant_load_metadata=false")
 if os.environ.get("CFC_JAX_TEST_DEFAULT_XLA") != "1" and "xla_cpu_use_fusion_emitters" not in os.environ.get(
         "XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAG).strip()

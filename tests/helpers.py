@@ -17,7 +17,9 @@ import numpy as np
 
 # XLA's defaults (xla/debug_options_flags.cc), which a user's process compiles with; the suite
 # compiles with cheaper settings (tests/conftest.py)
-USERS_XLA = {"xla_cpu_use_fusion_emitters": True, "xla_backend_optimization_level": 3}
+USERS_XLA = {"xla_cpu_use_fusion_emitters": True, "xla_backend_optimization_level": 3,
+             "xla_llvm_enable_alias_scope_metadata": True, "xla_llvm_enable_noalias_metadata": True,
+             "xla_llvm_enable_invariant_load_metadata": True}
 
 
 def fit_time_constant(t, y, y_inf, lo=1e-5, hi=0.3):

@@ -20,6 +20,7 @@ from ._closed_form import (
     edge_jump,
     peak_rate,
     rest_bias,
+    sharp_edge,
     steady_state,
     twin,
 )
@@ -99,6 +100,7 @@ __all__ = [
     "paper_params",
     "pareto_front",
     "peak_rate",
+    "sharp_edge",
     "plan_optimize",
     "plan_sweep",
     "reduced_normal_rate",

@@ -302,6 +302,48 @@ def peak_rate(p: Params, h=None, xi_init=None):
     return jnp.maximum(rate0, jnp.where(crosses, rate_sw, 0.0))
 
 
+# The sweep measures the peak rate in the defect window, which opens 5 edge widths past the
+# edge (``in_defect``); the rate of a first-order regime has decayed by ``exp(-delay / tau)``
+# there, and a smooth edge crossed in a time comparable to ``tau`` drives a slower rise than a
+# step. Both stay below ~2 % where the path takes at most this share of the response's fastest
+# time constant from the edge's middle to the window (tests/test_sweep.py: 0.7 % agrees to 3 %).
+EDGE_SHARPNESS = 0.01
+_BISECTIONS = 64  # halvings of [0, t]: the path's time at a position to 2^-64 of the run
+
+
+def _path_time(p: Params, x, t_hi):
+    """The time [s] in ``[0, t_hi]`` at which the desired path (eq 77), moving forward, reaches
+    ``x`` [m] (bisection; ``t_hi`` where it never does)."""
+    def halve(_, lo_hi):
+        lo, hi = lo_hi
+        mid = 0.5 * (lo + hi)
+        below = desired_tangential(p, mid)[0] < x
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, hi = jnp.broadcast_arrays(jnp.zeros_like(t_hi + x), t_hi + 0.0 * x)
+    return jax.lax.fori_loop(0, _BISECTIONS, halve, (lo, hi))[1]
+
+
+@takes_params
+@reals("t_final", finite=True)
+@jax.jit
+def sharp_edge(p: Params, t_final=10.0):
+    """Whether ``peak_rate`` is the peak rate a run of ``t_final`` [s] shows in the defect
+    (``in_defect``): the path starts before the edge, moves forward, is past the window's
+    opening (``x_defect + 5 w_edge``) before ``t_final``, and takes at most ``EDGE_SHARPNESS``
+    of the response's fastest time constant (``c / a`` of each regime it passes through) from
+    the edge's middle to that opening. Where it takes longer, the rate measured there has
+    decayed from the peak of a sharp step (the article's paper values: by orders of magnitude)."""
+    x_mid, x_open = p.x_defect, p.x_defect + 5.0 * p.w_edge
+    t_end = jnp.minimum(t_final, still_from(p))
+    forward = (p.v_max > 0) & (p.t_c1 <= p.t_c2) & (p.t_c4 <= p.t_c3) & (p.c0 < p.x_defect - 5.0 * p.w_edge)
+    reached = desired_tangential(p, t_end)[0] > x_open
+    delay = _path_time(p, x_open, t_end) - _path_time(p, x_mid, t_end)
+    _, (a0, _, c0), (a1, _, c1), _, _, crosses = _response(p, p.h, edge_jump(p, p.h))
+    tau = jnp.minimum(c0 / a0, jnp.where(crosses, c1 / a1, jnp.inf))
+    return forward & reached & (delay <= EDGE_SHARPNESS * tau)
+
+
 # A run ends at rest only where the surface under the tool is still: its rate times the loop's
 # time constant (the lag of a first-order loop behind a ramp) must stay below this share of
 # the end's defect depth or press depth ``|xi_0|``, whichever is larger.

@@ -26,7 +26,7 @@ import numpy as np
 from . import _board, _closed_loop, _compile, _processes, _store
 from ._board import Board, Sampling
 from ._checks import InputError, check_choice, check_memory, flag, real_array, seconds, whole_number
-from ._closed_form import CLOSED_FORM_UNITS, peak_rate, twin
+from ._closed_form import CLOSED_FORM_UNITS, peak_rate, sharp_edge, twin
 from ._compile import compiler_options
 from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
@@ -60,7 +60,9 @@ class SweepResult:
     under the tool at the end, the stiffness estimate and, in the full model, the arm model
     error) and ``peak_rate`` (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``), with
     ``at_rest`` and ``exact`` (``twin``'s): where either is false (the surface still moves under
-    the tool at the end, no finite steady state, or smooth contact) the steady twins are NaN. ``units`` maps every
+    the tool at the end, no finite steady state, or smooth contact) the steady twins are NaN, and
+    ``xi_dot_max``'s is NaN but for a ``step`` in exact contact whose edge the path crosses fast
+    against the loop (``sharp_edge``: the paper's values are not such a case). ``units`` maps every
     name to its unit; ``info`` records how the sweep was run.
     """
 
@@ -628,7 +630,8 @@ def _closed_form_grid(plan: SweepPlan) -> dict:
     out = dict(
         xi_ss=steady(ss.xi), F_err_ss=steady(ss.F_err), F_en_ss=steady(ss.F_en), tau=steady(ss.tau),
         # peak_rate is the rate past a step's sharp edge in exact contact: no twin otherwise
-        in_contact=ss.in_contact, xi_dot_max=jnp.where(tw.exact & (params.profile == "step"), peak_rate(p), jnp.nan),
+        in_contact=ss.in_contact,
+        xi_dot_max=jnp.where(tw.exact & (params.profile == "step") & sharp_edge(p, plan.t_final), peak_rate(p), jnp.nan),
         at_rest=tw.at_rest, exact=tw.exact,
     )
     return {k: np.broadcast_to(np.asarray(v), plan.shape).copy() for k, v in out.items()}

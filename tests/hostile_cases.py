@@ -107,6 +107,7 @@ NUMBERS = [
     ("edge_jump(P, h={v})", "h", ("None",)),
     ("peak_rate(P, h={v})", "h", ("None",)),
     ("peak_rate(P, xi_init={v})", "xi_init", ("None",)),
+    ("sharp_edge(P, t_final={v})", "t_final", ()),
     ("rest_bias(P, {v}, 0.0)", "c_tau_d", ()),
     ("rest_bias(P, 0.2, {v})", "c_n", ()),
     ("rest_bias(P, 0.2, 0.0, iterations={v})", "iterations", ()),

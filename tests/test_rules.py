@@ -409,6 +409,16 @@ def test_rule3_no_twin_where_the_closed_forms_do_not_hold():
     res = cfc_jax.sweep(p, {"eps_contact": [0.0, 0.005]}, t_final=10.0, progress=False)
     assert res.closed_form["exact"].tolist() == [True, False]
     assert np.isfinite(res.closed_form["F_err_ss"][0]) and np.isnan(res.closed_form["F_err_ss"][1])
+    # the paper's 1 mm edge is crossed in ~0.1 s, against a loop time constant of ~0.01 s: the
+    # defect window's peak rate is not a sharp step's, so no peak-rate twin beside it
+    assert np.isfinite(res.xi_dot_max).all() and np.isnan(res.closed_form["xi_dot_max"]).all()
+    sharp = cfc_jax.case_study_params(k_FP=0.8, w_edge=2e-6)
+    assert bool(cfc_jax.sharp_edge(sharp, 4.5))
+    for q, t_final in [(sharp, 1.0),  # the run ends before the path reaches the defect
+                       (sharp.replace(c0=0.29), 4.5),  # the path starts past the edge
+                       (sharp.replace(t_c1=4.0, t_c2=2.0), 4.5),  # the path moves backward
+                       (sharp.replace(w_edge=2e-4), 4.5)]:  # an edge 100 times wider
+        assert not bool(cfc_jax.sharp_edge(q, t_final)), q
 
 
 def test_rule4_a_store_is_resumed_only_by_the_same_grid_in_the_same_order(tmp_path):

@@ -42,6 +42,7 @@ from ._arm import TWO_LINK as arm
 from ._checks import InputError, check_choice, is_concrete, reals, seconds, whole_number
 from ._environment import surface_and_slope
 from ._params import Params, takes_params, xi_0
+from ._stability import loop_stable
 from ._trajectory import desired_tangential, still_from
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
@@ -357,7 +358,8 @@ class Twin(NamedTuple):
     steady: SteadyState
     h_end: jnp.ndarray  # [m] the surface under the tool at the end
     F_bias: jnp.ndarray  # [N] the arm model error's residual force there (full model)
-    at_rest: jnp.ndarray  # bool: a finite steady state, the surface under the tool still at the end
+    stable: jnp.ndarray  # bool: the loop is linearly stable over the run (``loop_stable``)
+    at_rest: jnp.ndarray  # bool: a finite, stable steady state, the surface under the tool still at the end
     exact: jnp.ndarray  # bool: exact contact (eps_contact = 0), the contact law of the closed forms
 
     @property
@@ -377,7 +379,9 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     ``payload``) as the residual force ``F_bias = rest_bias(p, c_tau_d, c_n)`` at rest (the
     reduced model has no arm). ``at_rest`` is false where the surface still moves under the
     tool at the end (a waviness or a ramp passed over at speed) or where the loop has no
-    finite steady state (``k_k = 0`` off contact): there the run has no steady state. ``exact``
+    finite steady state (``k_k = 0`` off contact), and where the loop is linearly unstable
+    somewhere along the run (``stable``, ``loop_stable``: in the full model a stiffness
+    underestimate against a wide force filter): there the run has no steady state. ``exact``
     is false with smooth contact (``eps_contact > 0``), whose force law the closed forms do not
     take. Where either is false (``holds``) the twin is no comparison. A noise-free board leaves the fixed point where it
     is (every held and filtered signal is constant there); noise does not, and the twin is
@@ -400,5 +404,6 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
         ss = steady_state(p, h_end, F_bias)
     rate = slope * v_end  # [m/s] of the surface under the tool
     lag = jnp.where(rate == 0, 0.0, jnp.abs(rate) * jnp.where(jnp.isfinite(ss.tau), ss.tau, jnp.inf))
-    at_rest = (lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))) & jnp.isfinite(ss.xi)
-    return Twin(ss, h_end, F_bias, at_rest, p.eps_contact == 0)
+    stable = loop_stable(p, model, t_final, ss.in_contact)
+    at_rest = (lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))) & jnp.isfinite(ss.xi) & stable
+    return Twin(ss, h_end, F_bias, stable, at_rest, p.eps_contact == 0)

@@ -35,6 +35,8 @@ divergence at run time.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,8 +53,13 @@ from ._workspace import check_workspace
 @jax.jit
 def _path_mass(p: Params, ts):
     # one compiled program (not a dozen eagerly dispatched ops, each compiled on first use)
-    x_path = desired_tangential(p, ts)[0]
-    y = jnp.full_like(x_path, p.F_end / p.k_e)
+    return _mass_at(p, desired_tangential(p, ts)[0])
+
+
+def _mass_at(p: Params, x_path):
+    """The plant's and the controller's normal inertia [kg] and the joints' normal viscous
+    friction [kg/s] with the tool at path position ``x_path`` [m], pressed ``F_end / k_e``."""
+    x_path, y = jnp.broadcast_arrays(x_path, p.F_end / p.k_e)  # (a swept k_e batches y alone)
     q1, q2 = arm.inverse_kinematics(p, x_path, y)
     tr = arm.kinematics(q1, q2)
     # the plant's (payload included) and the controller's normal inertia, and the normal
@@ -61,6 +68,50 @@ def _path_mass(p: Params, ts):
     damping = (p.a4 * j12 * j12 + p.a5 * j11 * j11) / arm.jacobian_det(p, tr) ** 2
     return (arm.normal_effective_mass(arm.plant(p), tr), arm.normal_effective_mass(arm.controller_model(p), tr),
             damping)
+
+
+def _hurwitz(c):
+    """Whether every root of the real polynomial ``c`` (highest power first, degree 2 or 4, a
+    positive leading coefficient) has a negative real part: the Routh-Hurwitz conditions,
+    traceable (``jit``, ``vmap``) where ``np.roots`` is not."""
+    positive = functools.reduce(jnp.logical_and, [jnp.asarray(v) > 0 for v in c])
+    if len(c) == 3:
+        return positive
+    a4, a3, a2, a1, a0 = c
+    d2 = a3 * a2 - a4 * a1
+    return positive & (d2 > 0) & (a1 * d2 - a3 * a3 * a0 > 0)
+
+
+PATH_SAMPLES = 33  # points of the path at which the arm's inertia is taken (``modes``, ``loop_stable``)
+
+
+def loop_stable(p: Params, model: str, t_final, in_contact_end):
+    """Whether the normal loop is linearly stable over a run of ``t_final`` [s]: in contact at
+    ``PATH_SAMPLES`` points of the path (the tool presses from the start; the full model's
+    quartic with the force filter, with the plant's and the controller's inertia there: a
+    stiffness underestimate can be unstable where the arm is heavy and stable where it is
+    light), and in the regime it ends in (``in_contact_end``; off contact
+    ``m s^2 + k_c s + k_k``) at the end. The reduced model's modes are first order. Traceable,
+    parameters broadcast; ``modes`` gives the roots of one set."""
+    K, c = p.k_FP * p.k_e + p.k_k, p.k_FV * p.k_e + p.k_c
+    if model == "reduced":
+        return jnp.where(in_contact_end, (K > 0) & (c > 0), (p.k_k > 0) & (p.k_c > 0))
+    w, z = p.w_f, p.zeta_f
+    ratio = 1.0 / (1.0 + p.k_e_error)  # k_e / k_e_hat
+
+    def in_contact(x):
+        m, m_hat, _ = _mass_at(p, x)
+        return _hurwitz([m, 2 * z * w * m + p.k_c, K + 2 * z * w * p.k_c + w**2 * (m - ratio * m_hat),
+                         c * w**2 + 2 * z * w * K, K * w**2])
+
+    def off_contact(x):
+        return _hurwitz([_mass_at(p, x)[0], p.k_c, p.k_k])
+
+    ts = jnp.linspace(0.0, t_final, PATH_SAMPLES)
+    along = jax.vmap(lambda t: in_contact(desired_tangential(p, t)[0]))(ts).all(axis=0)
+    x_end = desired_tangential(p, ts[-1])[0]
+    end = jnp.where(in_contact_end, in_contact(x_end), off_contact(x_end))
+    return _hurwitz([1.0, 2 * z * w, w**2]) & along & end
 
 
 def _roots(coefficients) -> np.ndarray:
@@ -102,7 +153,7 @@ def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[c
 
     def ends(with_damping=False):
         # (plant, controller) normal inertia [kg] where the plant's is least and most
-        m_n, m_hat, b = (np.asarray(v) for v in _path_mass(p, jnp.linspace(0.0, t_final, 33)))
+        m_n, m_hat, b = (np.asarray(v) for v in _path_mass(p, jnp.linspace(0.0, t_final, PATH_SAMPLES)))
         idx = (int(np.argmin(m_n)), int(np.argmax(m_n)))
         if with_damping:
             return [(float(m_n[i]), float(b[i])) for i in idx]

@@ -60,7 +60,8 @@ class SweepResult:
     under the tool at the end, the stiffness estimate and, in the full model, the arm model
     error) and ``peak_rate`` (``xi_ss, F_err_ss, F_en_ss, tau, in_contact, xi_dot_max``), with
     ``at_rest`` and ``exact`` (``twin``'s): where either is false (the surface still moves under
-    the tool at the end, no finite steady state, or smooth contact) the steady twins are NaN, and
+    the tool at the end, no finite steady state, a loop unstable along the path, or smooth contact) the
+    steady twins are NaN, and
     ``xi_dot_max``'s is NaN but for a ``step`` in exact contact whose edge the path crosses fast
     against the loop (``sharp_edge``: the paper's values are not such a case). ``units`` maps every
     name to its unit; ``info`` records how the sweep was run.

@@ -228,20 +228,27 @@ def test_rule3_the_full_models_twins_hold_every_mismatch_that_was_simulated():
     """A sweep over the payload, the arm model's error and the stiffness estimate's error: each
     run's end state equals its twin (the arm errors' residual force and the mismatch
     included), in the sweep's twins and in ``cfc_jax.twin``. Without the residual force the
-    twin of a 0.5 kg payload would be off by 0.2 N (measured here: 0.196 N)."""
+    twin of a 0.5 kg payload would be off by 0.2 N (measured here: 0.196 N). A stiffness
+    underestimate by half is unstable against the default force filter where the arm starts
+    (cfc_jax.modes): those runs diverge, and their twins say they cannot end at rest."""
     p = cfc_jax.paper_params()
-    grid = {"payload": [0.0, 0.5], "arm_error": [0.0, 0.1], "k_e_error": [0.0, 0.2]}
+    grid = {"payload": [0.0, 0.5], "arm_error": [0.0, 0.1], "k_e_error": [-0.5, 0.0, 0.2]}
     res = cfc_jax.sweep(p, grid, model="full", t_final=2.0, n_save=20, progress=False)
-    assert np.all(res.closed_form["at_rest"])
+    unstable = np.zeros(res.shape, bool)
+    unstable[..., 0] = True
+    assert (res.diverged == unstable).all() and (res.closed_form["at_rest"] == ~unstable).all()
     for k, tol in (("xi_ss", 1e-7), ("F_err_ss", 1e-4)):
-        np.testing.assert_allclose(res.metrics[k], res.closed_form[k], rtol=0, atol=tol)
+        np.testing.assert_allclose(res.metrics[k][~unstable], res.closed_form[k][~unstable], rtol=0, atol=tol)
+    assert np.isnan(res.closed_form["xi_ss"][unstable]).all()
     # the same twins, one by one
-    for idx in np.ndindex(2, 2, 2):
+    for idx in np.ndindex(*res.shape):
         q = p.replace(**{k: v[i] for (k, v), i in zip(grid.items(), idx)})
         tw = cfc_jax.twin(q, "full", 2.0)
-        assert float(tw.steady.F_err) == pytest.approx(res.closed_form["F_err_ss"][idx], rel=1e-12, abs=1e-15)
+        sweeps = res.closed_form["F_err_ss"][idx]
+        assert float(tw.steady.F_err) == pytest.approx(sweeps, rel=1e-12, abs=1e-15) if tw.holds else np.isnan(sweeps)
         assert (float(tw.F_bias) != 0.0) == (q.payload != 0 or q.arm_error != 0)
-    moved = res.closed_form["F_err_ss"][1, 0, 0] - float(cfc_jax.steady_state(p.replace(payload=0.5)).F_err)
+        assert bool(tw.stable) == (not unstable[idx])
+    moved = res.closed_form["F_err_ss"][1, 0, 1] - float(cfc_jax.steady_state(p.replace(payload=0.5)).F_err)
     assert abs(moved) > 0.1
 
 

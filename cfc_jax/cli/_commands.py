@@ -245,6 +245,8 @@ def _twin_summary(p, model: str, t_final: float, scenario: dict) -> dict:
             note = f"smooth contact (eps_contact = {float(p.eps_contact):g} m): the closed forms are of exact contact"
         elif not np.isfinite(float(ss.xi)):
             note = "no steady state: the loop has no finite rest point (k_k = 0 off the surface)"
+        elif not bool(tw.stable):
+            note = "no steady state: the linearized loop is unstable along the path (see cfc_jax.modes)"
         else:
             note = f"no steady state: the {p.profile} surface still moves under the tool at t = {t_final:g} s"
         out.update(xi=None, F_err=None, F_en=None, tau=None, in_contact=None, note=note)
@@ -382,13 +384,13 @@ def sweep_cmd(args, raw, scenario) -> dict:
     if largest is None:
         dev_line = ("  largest |xi_ss - closed form|: none to report (no combination settled without diverging"
                     + (f"; {no_twin} without a steady twin: the surface still moves under the tool at the end, no "
-                       "finite rest point, or smooth contact" if no_twin else "") + ")")
+                       "finite rest point, an unstable loop, or smooth contact" if no_twin else "") + ")")
     else:
         at = ", ".join(f"{k}={v:.4g}" for k, v in largest["at"].items())
         dev_line = f"  largest |xi_ss - closed form| over the settled runs = {largest['value']:.3g} m at {at}"
         if no_twin:
             dev_line += (f" ({no_twin} combination(s) without a steady twin, left out: the surface still moves under "
-                         "the tool at the end, no finite rest point, or smooth contact)")
+                         "the tool at the end, no finite rest point, an unstable loop, or smooth contact)")
     lines = [f"cfc_jax sweep: {summary['n_combinations']} combinations ({' x '.join(str(len(v)) for v in grid.values())}"
              f" over {', '.join(names)}), {summary['computed']} computed now, {summary['wall_s']:.2f} s, "
              f"dt = {summary['dt']:g} s",

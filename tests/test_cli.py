@@ -52,7 +52,7 @@ def test_main_job_runs_and_writes_outputs(tmp_path):
         s = summary[model]
         assert not s["diverged"]
         # mean over t in [5, 6] s, 1 s into the cavity (from t = 4 s): the steady state of 5.2
-        assert abs(s["cavity_steady"]["F_err"] - (-4.8)) < 0.01
+        assert abs(s["defect_steady"]["F_err"] - (-4.8)) < 0.01
         assert abs(s["flat_steady"]["F_en"] - (-10.0)) < 1e-3
 
 

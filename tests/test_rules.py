@@ -290,6 +290,15 @@ def test_rule3_the_command_line_shows_the_twin_of_what_ran_or_says_there_is_none
     line = next(ln for ln in text.splitlines() if "closed form" in ln.lower() or "twin" in ln.lower())
     assert "none" in line and "steady" in line, text
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["closed_form"]["reduced"]["at_rest"] is False
+    # the article's values of section 5.2 (in the cavity) and the labelled windows only where the
+    # run is where they were taken: a 2 s run has not reached the cavity, a uniform defect has no flat
+    for extra, where in [([], "paper"), (["--set", "t_final=2"], "before the cavity"),
+                         (["--set", "profile=uniform"], "no flat")]:
+        assert main(["simulate", "--model", "reduced", *extra, "--out", str(tmp_path / where)]) == 0
+        text = capsys.readouterr().out
+        s = json.loads((tmp_path / where / "summary.json").read_text())["reduced"]
+        assert ("flat_steady" in s) == (where == "paper") and ("defect_steady" in s) == (where != "before the cavity")
+        assert ("paper (5.2)" in text) == (where == "paper"), text
 
 
 # ------------------------------------------------------------------ rule 4

@@ -20,6 +20,7 @@ from .._closed_form import twin
 from .._closed_loop import MODELS
 from .._compile import compiler_options, loop_kernels, use_host_devices
 from .._costs import tracking_cost
+from .._environment import in_defect, surface
 from .._io import atomic_write, check_folder, code_version, package_version, version_text
 from .._metrics import settled
 from .._optimize import check_start, optimize_gains, plan_optimize
@@ -27,6 +28,7 @@ from .._planning import check_scale, plan_steps, resolve_dt, rollout_bytes
 from .._processes import coordinator_address, start_processes
 from .._rollout import simulate
 from .._sweep import plan_everywhere, sweep
+from .._trajectory import desired_tangential
 from .._workspace import check_workspace
 from .._xarray import INSTALL
 from ._parser import UsageError
@@ -156,6 +158,18 @@ def set_precision(args, scenario=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+# [s] the window of the article's flat steady state (section 5.2: pressing before the defect)
+FLAT_WINDOW = (2.5, 3.5)
+
+
+def _over_nominal_surface(p, t0, t1) -> bool:
+    """Whether the tool's desired path stays over the nominal surface from ``t0`` to ``t1`` [s]:
+    the surface under it within 1e-9 of the defect's depth of ``s = 0`` (ten edge widths off
+    a smooth edge)."""
+    x = desired_tangential(p, np.linspace(t0, t1, 101))[0]
+    return bool(np.all(np.abs(np.asarray(surface(p, x))) <= 1e-9 * abs(float(p.h))))
+
+
 def _window_mean(r, t0, t1):
     t = np.asarray(r.t)
     tol = 1e-9 * max(abs(t1), 1.0)
@@ -189,10 +203,13 @@ def simulate_cmd(args, raw, scenario) -> dict:
             "end_steady": _window_mean(r, max(0.0, t_end - 0.1 * t_end), t_end),
             "contact_at_end": bool(r.in_contact[-1]),
         }
-        if t_end > 3.5:
-            summary[m]["flat_steady"] = _window_mean(r, 2.5, 3.5)
-        summary[m]["cavity_steady"] = summary[m]["end_steady"]
+        if t_end > FLAT_WINDOW[1] and _over_nominal_surface(p, *FLAT_WINDOW):
+            summary[m]["flat_steady"] = _window_mean(r, *FLAT_WINDOW)
     twins = {m: _twin_summary(board_for(p, scenario, m)[0], m, t_end, scenario) for m in models}
+    ends_in_defect = bool(in_defect(p, desired_tangential(p, t_end)[0]))
+    for m in models:
+        if ends_in_defect and twins[m]["at_rest"]:  # the last 10 % over the defect, the surface still
+            summary[m]["defect_steady"] = summary[m]["end_steady"]
     summary["closed_form"] = twins
     plot = os.path.join(args.out, "fig14.png")
     from .._plots import fig14  # matplotlib where a plot is drawn (see _xi_plot)
@@ -205,7 +222,7 @@ def simulate_cmd(args, raw, scenario) -> dict:
              ("values at the end (mean over the last 10 % of the run; NOT a steady state where marked):"
               if any_unsettled else "steady state at the end (mean over the last 10 % of the run):"),
              f"  {'':20s}{'xi [m]':>14s}{'F_err [N]':>12s}{'F_en [N]':>12s}"]
-    if base_is_paper(raw):
+    if base_is_paper(raw) and ends_in_defect:  # section 5.2's values are those of the cavity
         lines.append(f"  {'paper (5.2)':20s}{-0.0002:>14.6f}{-4.8:>12.4f}{-5.2:>12.4f}")
     for m in models:
         tw = twins[m]

@@ -30,8 +30,9 @@ class TrackingCost:
 
     Units: ``w_F`` [1/N^2], ``w_xi`` [1/m^2], ``w_u`` [1/N^2] make the cost dimensionless.
     Samples that are NaN (after a divergence) are left out of the mean; use the
-    rollout's ``diverged`` flag to exclude the run (``optimize_gains`` does). The window
-    is an attribute, so ``optimize_gains`` refuses a window that holds no saved sample.
+    rollout's ``diverged`` flag to exclude the run (``optimize_gains`` does). Where the
+    window holds no finite sample the cost is NaN. The window is an attribute, so
+    ``optimize_gains`` refuses a window that holds no saved sample.
     """
 
     def __init__(self, w_F=1.0, w_xi=0.0, w_u=0.0, t_start=0.0, t_end=None):
@@ -60,7 +61,10 @@ class TrackingCost:
         val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2 + self.w_u * r.U_F**2
         m = m & jnp.isfinite(val)
         total = jnp.sum(jnp.where(m, val, 0.0))
-        return total / jnp.maximum(jnp.sum(m.astype(val.dtype)), 1.0)
+        n = jnp.sum(m.astype(val.dtype))
+        # no finite sample in the window: no mean (NaN), not 0; the division stays safe so that
+        # a derivative through a scenario set aside (jnp.where) is 0, not 0 * inf
+        return jnp.where(n > 0, total / jnp.maximum(n, 1.0), jnp.nan)
 
     def __repr__(self):
         return (f"tracking_cost(w_F={self.w_F!r}, w_xi={self.w_xi!r}, w_u={self.w_u!r}, t_start={self.t_start!r}, "

@@ -412,6 +412,20 @@ def test_rule5_zero_start_gains_are_refused_not_taken_to_the_log(ns):
         refused(ns, expr, "log")
 
 
+def test_rule5_a_tracking_cost_over_no_finite_sample_is_nan_and_its_derivative_set_aside_is_zero():
+    p = cfc_jax.paper_params()
+    r = cfc_jax.simulate(p, t_final=0.05)
+    assert np.isfinite(float(cfc_jax.tracking_cost()(r)))
+    assert np.isnan(float(cfc_jax.tracking_cost(t_start=1.0)(r)))  # the window is past the run
+    assert np.isnan(float(cfc_jax.tracking_cost()(r._replace(F_err=r.F_err * np.nan))))  # every sample NaN
+
+    def set_aside(k_k):  # a scenario whose window is empty, left out as optimize_gains leaves out a diverged one
+        loss = cfc_jax.tracking_cost(t_start=1.0)(cfc_jax.simulate(p.replace(k_k=k_k), t_final=0.05))
+        return jnp.where(jnp.isfinite(loss), loss, 0.0)
+
+    assert float(jax.grad(set_aside)(float(p.k_k))) == 0.0
+
+
 def test_rule3_no_twin_where_the_closed_forms_do_not_hold():
     """Smooth contact (the closed forms are of exact contact), a loop without a finite rest
     point (k_k = 0 pulled off the surface), and a horizon far past the path's end."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._checks import is_concrete, reals
+from ._checks import reals
 from ._params import Params, takes_params
 
 
@@ -28,11 +28,10 @@ def still_from(p: Params):
 @reals("t")
 def desired_tangential(p: Params, t):
     """``(c_tau_d [m], c_tau_d' [m/s], c_tau_d'' [m/s^2])`` at time ``t`` [s] (eq 77)."""
-    if is_concrete(t):
-        # evaluated where the path is still, the sum of its four softplus terms does not cancel
-        # to nothing at a huge t (a run's traced t stays below MAX_STEPS steps, where the
-        # cancellation costs below 1e-9 m)
-        t = jnp.minimum(t, still_from(p))
+    # evaluated where the path is still, the sum of its four softplus terms does not cancel to
+    # nothing at a huge t (also a traced one: jax.jit(desired_tangential)(p, 1e17)); before that
+    # time the minimum is t itself, bit for bit
+    t = jnp.minimum(t, still_from(p))
     pos = vel = acc = 0.0
     for t_c, sign in ((p.t_c1, 1.0), (p.t_c2, -1.0), (p.t_c4, 1.0), (p.t_c3, -1.0)):
         z = p.w_tau * (t - t_c)

@@ -504,6 +504,11 @@ def test_rule3_the_path_is_where_it_ends_at_any_time():
     p = cfc_jax.paper_params()
     end = float(cfc_jax.desired_tangential(p, 100.0)[0])
     assert end == pytest.approx(float(p.c0) + float(p.v_max) * (float(p.t_c2) - float(p.t_c1)), rel=1e-9)
+    traced = jax.jit(cfc_jax.desired_tangential)
     for t in (1e6, 1e15, 1e17, 1e300):
         assert float(cfc_jax.desired_tangential(p, t)[0]) == end
+        assert float(traced(p, t)[0]) == end and float(traced(p, t)[1]) < 1e-15  # still, also under jit
+    # before the path is still, the clamp leaves t as it is: the same bits eagerly and traced
+    ts = np.linspace(0.0, float(p.t_c2) + 1.0, 50)
+    np.testing.assert_array_equal(np.asarray(traced(p, ts)[0]), np.asarray(cfc_jax.desired_tangential(p, ts)[0]))
     assert float(jax.jit(lambda: cfc_jax.twin(p, "reduced", 1e17).h_end)()) == float(p.h)

@@ -167,6 +167,8 @@ CLI_REFUSALS = [
     (["simulate", "--set", "seed=true"], ["seed"]),
     (["simulate", "--set", "seed=-1"], ["seed"]),
     (["simulate", "--set", "seed=9223372036854775808"], ["seed must be below 2**63"]),
+    (["simulate", "--set", "seed=3"], ["seed = 3 draws the measurement noise", "asks for none"]),
+    (["sweep", "--set", "seed=3", "--grid", "k_c=400,500"], ["seed = 3", "leave seed out"]),
     (["simulate", "--set", "control_period='1e-3'"], ["control_period", "number"]),
     (["simulate", "--set", "control_period=true"], ["control_period", "number"]),
     (["simulate", "--set", "sensor_period=1+1j"], ["sensor_period"]),

@@ -252,7 +252,19 @@ def resolve(raw: dict) -> dict:
     if len(sizes) > 1:
         raise ScenarioError(f"optimize.scenarios lists must have one length, got lengths {sorted(sizes)}.")
     scenario["optimize"] = opt
+    if "seed" in scenario and not noise_asked(scenario):
+        raise ScenarioError(f"seed = {scenario['seed']} draws the measurement noise, and this scenario asks for none: "
+                            "give sigma_F or sigma_q > 0 (the full model), or leave seed out.")
     return scenario
+
+
+def noise_asked(scenario: dict) -> bool:
+    """Whether the scenario asks for measurement noise: ``sigma_F`` or ``sigma_q`` > 0 in
+    ``[params]``, the grid or the optimization's scenarios."""
+    p = build_params(scenario)
+    tables = [scenario.get("grid", {}), scenario.get("optimize", {}).get("scenarios", {})]
+    return float(p.sigma_F) > 0 or float(p.sigma_q) > 0 or any(
+        np.any(np.asarray(t.get(k, 0.0)) > 0) for t in tables for k in ("sigma_F", "sigma_q"))
 
 
 def board_settings(scenario: dict) -> dict:
@@ -262,11 +274,7 @@ def board_settings(scenario: dict) -> dict:
     scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
     named = {k: scenario[k] for k in ("control_period", "sensor_period", "delay") if k in scenario}
     kw = {"board": Board(**named)} if named else {}
-    p = build_params(scenario)
-    tables = [scenario.get("grid", {}), scenario.get("optimize", {}).get("scenarios", {})]
-    noisy = float(p.sigma_F) > 0 or float(p.sigma_q) > 0 or any(
-        np.any(np.asarray(t.get(k, 0.0)) > 0) for t in tables for k in ("sigma_F", "sigma_q"))
-    if noisy:
+    if noise_asked(scenario):
         kw["key"] = jax.random.key(int(scenario.get("seed", 0)))
     return kw
 

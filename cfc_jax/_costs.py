@@ -20,6 +20,7 @@ import numpy as np
 
 from ._checks import InputError, check_choice, real_dtype, suggest
 from ._params import ARRAY_FIELDS
+from ._planning import checked_beforehand
 from ._rollout import Rollout, simulate
 
 AGGREGATES = ("mean", "worst", "cvar")
@@ -148,8 +149,9 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
             if key is not None:
                 key = jax.random.wrap_key_data(key, impl=key_impl)
             q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)}, **sc)
-            r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                         key=key, checkpoint=checkpoint, board=board)
+            with checked_beforehand():  # (plan_optimize checked the scenarios' values)
+                r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
+                             key=key, checkpoint=checkpoint, board=board)
             c = cost(r)
             return jnp.where(r.diverged, 0.0, c), r.diverged
 

@@ -17,8 +17,9 @@ from ._closed_loop import MODELS
 from ._costs import check_names, start_gains, tracking_cost
 from ._optimize import auto_mode, checkpoint_for, default_optimizer, forward_value, forward_value_and_grad, strongly_typed
 from ._params import Params
-from ._planning import check_unbatched, plan_steps, resolve_dt, warn_reduced_limits
+from ._planning import check_scale, check_unbatched, checked_beforehand, plan_steps, resolve_dt, warn_reduced_limits
 from ._rollout import simulate
+from ._workspace import check_workspace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +54,9 @@ def _pareto_programs(key):
 
     def run_one(log_g, params):
         q = params.replace(**{g: jnp.exp(log_g[i]) for i, g in enumerate(gains)})
-        return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
-                        checkpoint=remat)
+        with checked_beforehand():  # (pareto_front checked the parameters' values)
+            return simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
+                            checkpoint=remat)
 
     def loss(log_g, ratio, params):
         r = run_one(log_g, params)
@@ -128,6 +130,9 @@ def pareto_front(
     # programs they are arguments): noise is refused, the reduced model's limits are warned of
     _board.plan(params, model, dt, t_final)
     warn_reduced_limits(params, model)
+    check_scale(params, model)
+    if model == "full":
+        check_workspace(params, t_final)
     g0 = jnp.log(jnp.asarray(start_gains(params, gains)))
     forward = auto_mode(model, len(gains)) == "forward"  # as optimize_gains' mode="auto"
     remat = checkpoint_for(forward, False, model, ratios.shape[0], n_seg * save_every)

@@ -7,6 +7,8 @@ Everything here takes concrete values and raises ``InputError`` with one line; `
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 import warnings
 
@@ -171,6 +173,46 @@ def check_scale(p: Params, model: str) -> None:
         if not v < 0.01 * DIVERGENCE_LIMIT:
             raise InputError(f"{what} = {v:.3g} {unit} reaches a hundredth of the divergence check ({DIVERGENCE_LIMIT:g} "
                              "in SI units), which would report the run diverged: scale the problem down.")
+
+
+def scale_below_limit(p: Params, model: str):
+    """``check_scale``'s test as a value, traceable: the press depth, ``|h|``, the smoothed
+    contact force and (full model) the force rate below a hundredth of ``DIVERGENCE_LIMIT``."""
+    limit = 0.01 * DIVERGENCE_LIMIT
+    ok = (jnp.abs(p.F_end / (p.k_e * (1.0 + p.k_e_error))) < limit) & (jnp.abs(p.h) < limit) & (
+        p.eps_contact * p.k_e < limit)
+    return ok & (jnp.abs(p.F_end) * p.w_f < limit) if model == "full" else ok
+
+
+_CHECKED_BEFOREHAND = contextvars.ContextVar("cfc_jax_checked_beforehand", default=False)
+
+
+@contextlib.contextmanager
+def checked_beforehand():
+    """Within: ``simulate`` adds no run-time warnings (``warn_when_false``) for the checks its
+    caller made on concrete values before tracing it with those values as arguments
+    (``optimize_gains``, ``pareto_front``): the compiled program stays free of host callbacks."""
+    token = _CHECKED_BEFOREHAND.set(True)
+    try:
+        yield
+    finally:
+        _CHECKED_BEFOREHAND.reset(token)
+
+
+def was_checked_beforehand() -> bool:
+    return _CHECKED_BEFOREHAND.get()
+
+
+def warn_when_false(ok, message: str) -> None:
+    """Warn (``CfcWarning``) with ``message`` when the traced ``ok`` turns out false as the
+    program runs: for a check that cannot refuse beforehand because the values it reads are
+    traced (a caller's ``jit``, ``vmap`` or ``grad``). Under ``vmap`` it is asked once per
+    element; Python's warning filter shows it once per place."""
+    def warn(ok):
+        if not np.all(ok):
+            warnings.warn(message, CfcWarning, stacklevel=1)
+
+    jax.debug.callback(warn, ok)
 
 
 def warn_reduced_limits(p: Params, model: str) -> None:

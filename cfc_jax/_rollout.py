@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from . import _board, _closed_loop, _compile
 from ._adjoint import rk4_adjoint
 from ._board import Board
-from ._checks import check_choice, check_memory, flag, seconds
+from ._checks import check_choice, check_memory, flag, is_concrete, seconds
 from ._integrators import INTEGRATORS, staged
 from ._params import Params
 from ._planning import (
@@ -31,9 +31,12 @@ from ._planning import (
     plan_steps,
     resolve_dt,
     rollout_bytes,
+    scale_below_limit,
     warn_reduced_limits,
+    warn_when_false,
+    was_checked_beforehand,
 )
-from ._workspace import check_workspace, workspace_known
+from ._workspace import check_workspace, path_in_workspace, workspace_known
 
 
 class Rollout(NamedTuple):
@@ -228,6 +231,13 @@ def signals(p: Params, model: str, ts, xs, bad_at=None, sampling=None) -> dict:
     return {k: mask(v) for k, v in sig.items()}
 
 
+TRACED_WORKSPACE = ("the desired path leaves the arm's workspace or passes a singular configuration (cfc_jax.check_workspace; "
+                    "not refused beforehand, the path's fields being traced): the run is NaN from there and flagged "
+                    "diverged, which is not an instability.")
+TRACED_SCALE = ("the problem's own scale reaches a hundredth of the divergence check (cfc_jax.check_scale; not refused "
+                "beforehand, the fields being traced): a run flagged diverged may not be unstable; scale the problem down.")
+
+
 @functools.partial(_compile.jit, static_argnames=("model", "integrator", "n_seg", "save_every", "checkpoint", "sampling"))
 def _run(p: Params, dt, key=None, counts=None, *, model: str, integrator: str, n_seg: int, save_every: int,
          checkpoint: str = "segments", sampling=None) -> Rollout:
@@ -303,7 +313,9 @@ def simulate(
         cannot be refused beforehand) comes back diverged at ``t = 0``.
 
     With concrete parameters the full model's desired path is also checked against the
-    arm's workspace (``check_workspace``), and the saved samples against free memory.
+    arm's workspace (``check_workspace``), and the saved samples against free memory. Where the
+    fields these checks read are traced, a run that fails them comes back diverged and a
+    ``CfcWarning`` says why as it runs.
 
     Returns:
       a ``Rollout`` of ``T = n + 1`` samples at ``t = 0, save_every*dt, ...``.
@@ -325,6 +337,12 @@ def simulate(
         check_memory(rollout_bytes(model, n_seg + 1), "the saved samples", "save fewer samples (save_every)")
         if model == "full" and workspace_known(params):  # (a vmap over gains keeps the path concrete)
             check_workspace(params, t_final)
+    # what cannot be refused beforehand, where the fields it reads are traced, is told as the run goes
+    if model == "full" and not workspace_known(params) and not was_checked_beforehand():
+        warn_when_false(path_in_workspace(params, t_final), TRACED_WORKSPACE)
+    scale_fields = (params.F_end, params.k_e, params.k_e_error, params.h, params.eps_contact, params.w_f)
+    if not was_checked_beforehand() and not all(is_concrete(v) for v in scale_fields):
+        warn_when_false(scale_below_limit(params, model), TRACED_SCALE)
     static = None if sampling is None else sampling.static()
     counts = None if sampling is None else sampling.counts()
     return _run(params, dt, key if sampling is not None and sampling.noisy else None, counts, model=model,

@@ -71,3 +71,17 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
                 f"({x[i]:.4g}, {y:.3g}) m puts the arm {'stretched' if c[i] > 0 else 'folded'} "
                 f"(|sin(q2 - q1)| = {s[i]:.2g} < {min_sin:g}), where the Jacobian cannot be inverted."
             )
+
+
+def path_in_workspace(p: Params, t_final, min_sin: float = 1e-2):
+    """``check_workspace``'s test as a value, traceable (``jit``, ``vmap``, ``grad``): whether the
+    desired path over ``[0, t_final]`` [s], at the nominal surface and at the deepest press, stays
+    inside the arm's reach and ``min_sin`` away from its singular configurations."""
+    ts = jnp.linspace(0.0, t_final, 257)
+    x, s_path = _path_and_surface(p, ts)
+    deep = jnp.min(s_path) + jnp.minimum(0.0, p.F_end / p.k_e)
+    ok = jnp.array(True)
+    for y in (0.0, deep):
+        c = (x**2 + y**2 - p.l1**2 - p.l2**2) / (2 * p.l1 * p.l2)
+        ok = ok & jnp.all(jnp.abs(c) < 1.0) & jnp.all(jnp.sqrt(jnp.maximum(0.0, 1.0 - c**2)) >= min_sin)
+    return ok

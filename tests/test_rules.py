@@ -162,6 +162,25 @@ def test_rule7_one_line_for_every_failure_a_user_causes(ns, expr, needle):
 
 # ------------------------------------------------------------------ rule 6
 
+def test_rule6_a_check_that_cannot_refuse_traced_values_warns_as_the_run_goes():
+    """Under a vmap over the path's start the workspace cannot be checked beforehand: the run
+    that leaves it comes back diverged, and a warning says why. Where the caller checked the
+    concrete values before (optimize_gains), its compiled loss holds no such callback."""
+    from cfc_jax._costs import make_loss
+
+    p = cfc_jax.paper_params()
+    run = jax.jit(jax.vmap(lambda c0: cfc_jax.simulate(p.replace(c0=c0), "full", t_final=0.05, save_every=50).diverged))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not run(np.array([0.22, 0.25])).any()  # inside: no warning
+    with pytest.warns(cfc_jax.CfcWarning, match="leaves the arm's workspace"):
+        assert run(np.array([0.22, 0.9])).tolist() == [False, True]
+    loss = make_loss(("k_k", "k_c"), "full", 0.05, 1e-4, 10, "mean", 0.1)
+    program = jax.make_jaxpr(loss)(jnp.log(jnp.array([24000.0, 500.0])), jnp.zeros(1, bool), p, {},
+                                   cfc_jax.tracking_cost())
+    assert "callback" not in str(program)
+
+
 @pytest.mark.parametrize("expr", cases.TRACED_REFUSALS)
 def test_rule6_checks_hold_inside_jit_with_parameters_closed_over(ns, expr):
     eager = refused(ns, expr)

@@ -196,7 +196,8 @@ def test_diverging_sample_in_a_batch_is_flagged_and_isolated():
     p = cfc_jax.paper_params()
     w_f = jnp.array([2000.0, 3000.0, 1e5, 1000.0])
     run = lambda k: cfc_jax.simulate(p.replace(w_f=k), "full", t_final=0.3, dt=1e-4, save_every=10)  # noqa: E731
-    batch = jax.vmap(run)(w_f)
+    with pytest.warns(cfc_jax.CfcWarning, match="scale"):  # |F_end| w_f = 1e6 N/s, refused where w_f is concrete
+        batch = jax.vmap(run)(w_f)
     assert batch.diverged.tolist() == [False, False, True, False]
     t_bad = float(batch.t_diverged[2])
     assert 0 < t_bad < 0.3 and np.isinf(np.asarray(batch.t_diverged)[[0, 1, 3]]).all()

@@ -95,6 +95,11 @@ def reals(*names: str, finite: bool = False):
                         given[name] = v = np.asarray(v, dtype=float)
                     if finite and is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
                         raise InputError(f"{name} must be finite, got {_described(v)}.")
+                    if finite and is_concrete(v) and not isinstance(v, jax.Array):  # JAX converts it to its float
+                        top = float(jax.numpy.finfo(jax.numpy.result_type(float)).max)
+                        if np.any(np.abs(np.asarray(v, dtype=float)) > top):
+                            raise InputError(f"{name} overflows {jax.numpy.result_type(float)}, JAX's float "
+                                             f"(jax_enable_x64 is off): got {_described(v)}.")
             return fn(*bound.args, **bound.kwargs)
 
         return checked

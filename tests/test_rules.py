@@ -431,6 +431,15 @@ def test_rule5_zero_start_gains_are_refused_not_taken_to_the_log(ns):
         refused(ns, expr, "log")
 
 
+@pytest.mark.parametrize("t", [1e39, [1.0, 1e39], np.array([1e39])])
+def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(t):
+    from helpers import enable_x64
+
+    with enable_x64(False):
+        with pytest.raises(InputError, match="t overflows float32"):
+            cfc_jax.closed_form(cfc_jax.paper_params(), t)
+
+
 def test_rule5_a_tracking_cost_over_no_finite_sample_is_nan_and_its_derivative_set_aside_is_zero():
     p = cfc_jax.paper_params()
     r = cfc_jax.simulate(p, t_final=0.05)

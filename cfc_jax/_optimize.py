@@ -296,24 +296,48 @@ def _check_bounds(bounds, gains) -> dict:
     return bounds
 
 
+def _value_text(v) -> str:
+    """``v`` as text that changes with every one of its values: an array by its dtype, shape
+    and a hash of its bytes (``repr`` elides arrays of more than 1000 elements)."""
+    if isinstance(v, (np.ndarray, np.generic, jax.Array)):
+        try:
+            a = np.ascontiguousarray(np.asarray(v))
+        except Exception:  # (a traced value has no bytes)
+            return repr(v)
+        return f"array({a.dtype}, {a.shape}, {hashlib.sha256(a.tobytes()).hexdigest()[:16]})"
+    if isinstance(v, (list, tuple)):
+        return f"{type(v).__name__}({', '.join(_value_text(x) for x in v)})"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k!r}: {_value_text(x)}" for k, x in sorted(v.items(), key=lambda kv: repr(kv[0]))) + "}"
+    return repr(v)
+
+
+def _is_data(v) -> bool:
+    return isinstance(v, (int, float, complex, np.ndarray, np.generic, jax.Array)) or (
+        isinstance(v, (list, tuple)) and all(_is_data(x) for x in v))
+
+
 def _fingerprint(fn) -> str:
     """Stable across processes: module, name and compiled code of a function (not its address),
     with what it is bound to (a ``functools.partial``'s function and arguments, a callable
-    object's attributes)."""
+    object's attributes, the values it closes over, its defaults and the numbers and arrays
+    it reads from its module's globals)."""
     if isinstance(fn, functools.partial):
-        bound = repr((fn.args, sorted((fn.keywords or {}).items())))
+        bound = _value_text((fn.args, sorted((fn.keywords or {}).items())))
         return f"partial({_fingerprint(fn.func)}):{hashlib.sha256(bound.encode()).hexdigest()[:16]}"
     code = getattr(fn, "__code__", None)
     if code is None:
-        state = repr(sorted(vars(fn).items())) if hasattr(fn, "__dict__") else ""
+        state = _value_text(sorted(vars(fn).items())) if hasattr(fn, "__dict__") else ""
         call = getattr(type(fn), "__call__", None)
         inner = _fingerprint(call) if getattr(call, "__code__", None) is not None else ""
         h = hashlib.sha256((state + inner).encode()).hexdigest()[:16]
         return f"{type(fn).__module__}.{type(fn).__qualname__}:{h}"
-    # the values it closes over and its defaults too: the same lambda with another weight is
-    # another cost
+    # the values it closes over, its defaults and the data globals it reads: the same lambda
+    # with another weight is another cost
     bound = [getattr(c, "cell_contents", None) for c in (getattr(fn, "__closure__", None) or ())]
-    extra = repr((code.co_consts, code.co_names, bound, getattr(fn, "__defaults__", None)))
+    env = getattr(fn, "__globals__", {})
+    read = sorted((n, env[n]) for n in code.co_names if n in env and _is_data(env[n]))
+    extra = _value_text((code.co_consts, code.co_names, bound, getattr(fn, "__defaults__", None), read))
     h = hashlib.sha256(code.co_code + extra.encode()).hexdigest()[:16]
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}:{h}"
 
@@ -560,7 +584,9 @@ class _Programs:
         # two programs
         cost_arg = (jax.tree_util.tree_map(lambda w: jnp.asarray(w, jnp.result_type(float)), cost)
                     if isinstance(cost, TrackingCost) else None)
-        cost_key = ("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost) else cost
+        # (a cost function with other closed-over or global values traces to another program)
+        cost_key = (("tracking", jax.tree_util.tree_structure(cost)) if isinstance(cost, TrackingCost)
+                    else (cost, _fingerprint(cost)))
         key = (plan.gains, plan.model, plan.t_final, plan.dt, plan.save_every, plan.aggregate, plan.cvar_alpha,
                plan.mode, optimizer, cost_key, plan.params.profile, tuple(scen_j), plan.n_scenarios,
                str(jnp.result_type(float)), plan.board, plan.key_impl, plan.remat)

@@ -526,6 +526,37 @@ def test_rule4_a_checkpoint_is_keyed_on_what_the_cost_is_bound_to():
     assert _fingerprint(closing) != before
     assert _fingerprint(functools.partial(cost, w=1.0)) != _fingerprint(functools.partial(cost, w=2.0))
     assert _fingerprint(cfc_jax.tracking_cost(1.0)) != _fingerprint(cfc_jax.tracking_cost(2.0))
+    # arrays of more than 1000 elements, which repr elides, by every value
+    make = lambda w: (lambda r: jnp.mean(w * r.F_err**2))  # noqa: E731
+    w1 = np.ones(1001)
+    w2 = w1.copy()
+    w2[500] = 2.0
+    assert _fingerprint(make(jnp.asarray(w1))) != _fingerprint(make(jnp.asarray(w2)))
+    assert _fingerprint(functools.partial(cost, w=w1)) != _fingerprint(functools.partial(cost, w=w2))
+    # a number the cost reads from its module's globals
+    global _WEIGHT
+    _WEIGHT = 1.0
+    before = _fingerprint(_global_cost)
+    _WEIGHT = 1e-3
+    assert _fingerprint(_global_cost) != before
+
+
+_WEIGHT = 1.0
+
+
+def _global_cost(r):
+    return _WEIGHT * jnp.mean(r.F_err**2)
+
+
+def test_rule4_an_optimization_reads_the_cost_globals_of_now_not_of_its_first_call():
+    p = cfc_jax.paper_params(k_k=5000.0, k_c=100.0)
+    global _WEIGHT
+    _WEIGHT = 1.0
+    kw = dict(gains=("k_k",), steps=0, t_final=0.5, progress=False)
+    a = cfc_jax.optimize_gains(p, _global_cost, **kw).loss
+    _WEIGHT = 1e-3
+    b = cfc_jax.optimize_gains(p, _global_cost, **kw).loss
+    assert b == pytest.approx(1e-3 * a, rel=1e-12)
 
 
 def test_rule3_the_path_is_where_it_ends_at_any_time():

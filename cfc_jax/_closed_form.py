@@ -44,6 +44,7 @@ from ._environment import surface_and_slope
 from ._params import Params, takes_params, xi_0
 from ._stability import loop_stable
 from ._trajectory import desired_tangential, still_from
+from ._workspace import path_in_workspace
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
 # was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
@@ -235,7 +236,7 @@ def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
 
     Args:
       p: parameters (arrays broadcast against ``t``).
-      t: times [s] from the start (``>= 0``), any shape.
+      t: times [s] from the start (``>= 0``), any shape; a traced ``t < 0`` gives NaN.
     """
     if is_concrete(t) and np.any(np.asarray(t) < 0):
         raise InputError(f"t must be >= 0 (seconds from the start), got a minimum of {float(np.min(t)):g} s.")
@@ -258,9 +259,11 @@ def _closed_form(p: Params, t, h, xi_init) -> ClosedForm:
     xi_dot = (b - a * xi) / c
     F_en = p.k_e * jnp.minimum(xi + xi0 - h, 0.0)
     in_contact = jnp.where(before, start_in, ~start_in)
+    # before the start (a traced t < 0, refused where t is concrete) there is no response
+    xi, xi_dot, F_en = (jnp.where(t >= 0, v, jnp.nan) for v in (xi, xi_dot, F_en))
     return ClosedForm(
         t=t + 0.0 * xi, xi=xi, xi_dot=xi_dot, F_en=F_en, F_err=p.F_end - F_en,
-        c_n=xi + xi0, in_contact=in_contact, t_switch=t_sw,
+        c_n=xi + xi0, in_contact=in_contact & (t >= 0), t_switch=t_sw,
     )
 
 
@@ -358,7 +361,7 @@ class Twin(NamedTuple):
     steady: SteadyState
     h_end: jnp.ndarray  # [m] the surface under the tool at the end
     F_bias: jnp.ndarray  # [N] the arm model error's residual force there (full model)
-    stable: jnp.ndarray  # bool: the loop is linearly stable over the run (``loop_stable``)
+    stable: jnp.ndarray  # bool: the loop is linearly stable over the run (``loop_stable``), in the arm's reach
     at_rest: jnp.ndarray  # bool: a finite, stable steady state, the surface under the tool still at the end
     exact: jnp.ndarray  # bool: exact contact (eps_contact = 0), the contact law of the closed forms
 
@@ -402,8 +405,17 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
         # exactly 0 without an arm model error (rest_bias computes it to round-off, ~1e-17 N)
         F_bias = jnp.where((p.arm_error != 0) | (p.payload != 0), rest_bias(p, x_end, ss.c_n), 0.0)
         ss = steady_state(p, h_end, F_bias)
-    rate = slope * v_end  # [m/s] of the surface under the tool
+    # [m/s] the surface under the tool, its largest rate over the last 10 % of the run (at the
+    # end alone a trough or crest of a waviness, passed at speed, has a zero rate)
+    def surface_rate(t):
+        x, v, _ = desired_tangential(p, t)
+        return surface_and_slope(p, x)[1] * v
+
+    ts = jnp.linspace(0.9 * t_final, t_final, 33, dtype=jnp.result_type(float))
+    rate = jnp.max(jnp.abs(jax.vmap(surface_rate)(ts)), axis=0)
     lag = jnp.where(rate == 0, 0.0, jnp.abs(rate) * jnp.where(jnp.isfinite(ss.tau), ss.tau, jnp.inf))
     stable = loop_stable(p, model, t_final, ss.in_contact)
+    if model == "full":  # (an arm that cannot follow the path has no rest to come to)
+        stable = stable & path_in_workspace(p, t_final)
     at_rest = (lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))) & jnp.isfinite(ss.xi) & stable
     return Twin(ss, h_end, F_bias, stable, at_rest, p.eps_contact == 0)

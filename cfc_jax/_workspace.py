@@ -74,14 +74,19 @@ def check_workspace(p: Params, t_final: float, min_sin: float = 1e-2) -> None:
 
 
 def path_in_workspace(p: Params, t_final, min_sin: float = 1e-2):
-    """``check_workspace``'s test as a value, traceable (``jit``, ``vmap``, ``grad``): whether the
-    desired path over ``[0, t_final]`` [s], at the nominal surface and at the deepest press, stays
-    inside the arm's reach and ``min_sin`` away from its singular configurations."""
+    """``check_workspace``'s test as a value, traceable (``jit``, ``vmap``, ``grad``; parameters
+    broadcast): whether the desired path over ``[0, t_final]`` [s], at the nominal surface and at
+    the deepest press, stays inside the arm's reach and ``min_sin`` away from its singular
+    configurations."""
     ts = jnp.linspace(0.0, t_final, 257)
-    x, s_path = _path_and_surface(p, ts)
-    deep = jnp.min(s_path) + jnp.minimum(0.0, p.F_end / p.k_e)
-    ok = jnp.array(True)
-    for y in (0.0, deep):
-        c = (x**2 + y**2 - p.l1**2 - p.l2**2) / (2 * p.l1 * p.l2)
-        ok = ok & jnp.all(jnp.abs(c) < 1.0) & jnp.all(jnp.sqrt(jnp.maximum(0.0, 1.0 - c**2)) >= min_sin)
-    return ok
+    x_all, s_all = jax.vmap(lambda t: _path_and_surface(p, t))(ts)  # (257, *batch)
+    deep = jnp.min(s_all, axis=0) + jnp.minimum(0.0, p.F_end / p.k_e)
+
+    def reachable(x):
+        ok = True
+        for y in (0.0, deep):
+            c = (x**2 + y**2 - p.l1**2 - p.l2**2) / (2 * p.l1 * p.l2)
+            ok = ok & (jnp.abs(c) < 1.0) & (jnp.sqrt(jnp.maximum(0.0, 1.0 - c**2)) >= min_sin)
+        return ok
+
+    return jnp.all(jax.vmap(reachable)(x_all), axis=0)

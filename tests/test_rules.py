@@ -312,11 +312,12 @@ def test_rule3_the_command_line_shows_the_twin_of_what_ran_or_says_there_is_none
     # the article's values of section 5.2 (in the cavity) and the labelled windows only where the
     # run is where they were taken: a 2 s run has not reached the cavity, a uniform defect has no flat
     for extra, where in [([], "paper"), (["--set", "t_final=2"], "before the cavity"),
-                         (["--set", "profile=uniform"], "no flat")]:
+                         (["--set", "t_final=4.2"], "over the edge"), (["--set", "profile=uniform"], "no flat")]:
         assert main(["simulate", "--model", "reduced", *extra, "--out", str(tmp_path / where)]) == 0
         text = capsys.readouterr().out
         s = json.loads((tmp_path / where / "summary.json").read_text())["reduced"]
-        assert ("flat_steady" in s) == (where == "paper") and ("defect_steady" in s) == (where != "before the cavity")
+        assert ("flat_steady" in s) == (where in ("paper", "over the edge"))
+        assert ("defect_steady" in s) == (where in ("paper", "no flat")), (where, s)
         assert ("paper (5.2)" in text) == (where == "paper"), text
 
 
@@ -470,6 +471,13 @@ def test_rule3_no_twin_where_the_closed_forms_do_not_hold():
     # the paper's 1 mm edge is crossed in ~0.1 s, against a loop time constant of ~0.01 s: the
     # defect window's peak rate is not a sharp step's, so no peak-rate twin beside it
     assert np.isfinite(res.xi_dot_max).all() and np.isnan(res.closed_form["xi_dot_max"]).all()
+    # at a trough of a waviness passed at speed the surface's rate is zero for an instant only
+    wavy = cfc_jax.case_study_params(profile="sine", L_defect=0.02)
+    assert not bool(cfc_jax.twin(wavy, "reduced", 5.667).at_rest) and bool(cfc_jax.twin(wavy, "reduced", 10.0).at_rest)
+    # an arm that cannot reach the path has no rest to come to
+    assert not bool(cfc_jax.twin(p.replace(c0=0.6), "full").stable)
+    # a response before the start does not exist, also where t is traced
+    assert np.isnan(float(jax.jit(lambda t: cfc_jax.closed_form(p, t).xi)(-1.0)))
     sharp = cfc_jax.case_study_params(k_FP=0.8, w_edge=2e-6)
     assert bool(cfc_jax.sharp_edge(sharp, 4.5))
     for q, t_final in [(sharp, 1.0),  # the run ends before the path reaches the defect

@@ -206,7 +206,8 @@ def simulate_cmd(args, raw, scenario) -> dict:
         if t_end > FLAT_WINDOW[1] and _over_nominal_surface(p, *FLAT_WINDOW):
             summary[m]["flat_steady"] = _window_mean(r, *FLAT_WINDOW)
     twins = {m: _twin_summary(board_for(p, scenario, m)[0], m, t_end, scenario) for m in models}
-    ends_in_defect = bool(in_defect(p, desired_tangential(p, t_end)[0]))
+    # the whole last 10 % of the run (the window of end_steady) over the defect
+    ends_in_defect = bool(np.all(np.asarray(in_defect(p, desired_tangential(p, np.linspace(0.9 * t_end, t_end, 33))[0]))))
     for m in models:
         if ends_in_defect and twins[m]["at_rest"]:  # the last 10 % over the defect, the surface still
             summary[m]["defect_steady"] = summary[m]["end_steady"]

@@ -60,8 +60,16 @@ def _nice_floor(x: float) -> float:
     return 10.0 ** (e - 1) * 5.0
 
 
+# [s] the shortest step ``dt='auto'`` picks: a stability bound below it comes from a mode too
+# fast to integrate (a gain or stiffness near 0 or the float range's end), refused
+MIN_AUTO_DT = 1e-12
+
+
 def auto_dt(model: str, bound: float) -> float:
     """The model's default step, or a round step at half the stability bound if smaller."""
+    if not bound >= 2 * MIN_AUTO_DT:
+        raise InputError(f"the linear stability bound of these gains is dt_max={bound:.3g} s: no step of at least "
+                         f"{MIN_AUTO_DT:g} s integrates them (cfc_jax.modes names the fastest mode).")
     return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
 
 
@@ -92,7 +100,8 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
         if dt > bound:
             raise InputError(
                 f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s for these gains "
-                f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label}). Use dt <= {bound:.3g}, or dt='auto'."
+                f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label})."
+                + (f" Use dt <= {bound:.3g}, or dt='auto'." if bound >= 2 * MIN_AUTO_DT else " No step integrates it.")
             )
     return dt
 

@@ -209,12 +209,13 @@ def _limits(mode_lists, integrator: str):
         lams[i, : len(r)], pad[i, : len(r)] = r, False
     lo = np.zeros(len(rows))
     hi = 10.0 / np.maximum(np.abs(lams).max(axis=1), 1e-12)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        ok = np.all(np.abs(amplification(integrator, lams * mid[:, None])) <= 1.0 + 1e-12, axis=1)
-        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    # the limiting mode: the one that goes unstable just above the bound (padding never is)
-    z = np.abs(amplification(integrator, lams * (hi * 1.0001)[:, None]))
+    with np.errstate(invalid="ignore", over="ignore"):  # an infinite mode (a gain of 1e-320) bounds the step to 0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            ok = np.all(np.abs(amplification(integrator, lams * mid[:, None])) <= 1.0 + 1e-12, axis=1)
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+        # the limiting mode: the one that goes unstable just above the bound (padding never is)
+        z = np.abs(amplification(integrator, lams * (hi * 1.0001)[:, None]))
     z[pad] = -np.inf
     # back to each list's own index
     return lo, np.array([k[int(w)] for k, w in zip(kept, np.argmax(z, axis=1))])

@@ -259,6 +259,8 @@ TOML_REFUSALS = [
 # ------------------------------------------------------------------ rule 7: one line each
 # (Python expression, text the InputError's one line must hold)
 API_REFUSALS = [
+    ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt='auto')", "no step of at least"),
+    ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt=1e-3)", "No step integrates it"),
     ("start_processes(timeout='x')", "timeout"),
     ("start_processes(timeout=float('nan'))", "timeout"),
     ("start_processes('localhost:70000', 2, 0)", "port"),

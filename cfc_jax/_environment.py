@@ -27,7 +27,7 @@ def _smooth_relu(z, w):
 
 
 @takes_params
-@reals("x")
+@reals("x", finite=True)
 def surface(p: Params, x):
     r"""Height of the real surface ``s(x)`` [m] at path position ``x = c_tau`` [m].
 

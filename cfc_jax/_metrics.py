@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _closed_loop, _compile
-from ._checks import InputError, check_choice, real_dtype, real_number, whole_number
+from ._checks import InputError, check_choice, is_concrete, real_dtype, real_number, whole_number
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._params import Params, check_one_set
@@ -240,6 +240,8 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     check_choice("integrator", integrator, tuple(INTEGRATORS))
     check_one_set(p, "rollout_metrics", "vmap it over the batch (as sweep does)")
     real_dtype("dt", dt)
+    if is_concrete(dt) and not (np.all(np.isfinite(np.asarray(dt))) and np.all(np.asarray(dt) > 0)):
+        raise InputError(f"dt must be a finite number of seconds > 0, got {dt!r}.")
     n_seg, save_every = whole_number("n_seg", n_seg, 1), whole_number("save_every", save_every, 1)
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
                                                  save_every=save_every, sampling=sampling, counts=counts, key=key)

@@ -25,7 +25,7 @@ def still_from(p: Params):
 
 
 @takes_params
-@reals("t")
+@reals("t", finite=True)
 def desired_tangential(p: Params, t):
     """``(c_tau_d [m], c_tau_d' [m/s], c_tau_d'' [m/s^2])`` at time ``t`` [s] (eq 77)."""
     # evaluated where the path is still, the sum of its four softplus terms does not cancel to

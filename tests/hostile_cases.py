@@ -259,6 +259,8 @@ TOML_REFUSALS = [
 # ------------------------------------------------------------------ rule 7: one line each
 # (Python expression, text the InputError's one line must hold)
 API_REFUSALS = [
+    ("rollout_metrics(P, model='reduced', integrator='rk4', dt=-1e-3, n_seg=10, save_every=10)", "dt must be"),
+    ("rollout_metrics(P, model='reduced', integrator='rk4', dt=float('nan'), n_seg=10, save_every=10)", "dt must be"),
     ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt='auto')", "no step of at least"),
     ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt=1e-3)", "No step integrates it"),
     ("start_processes(timeout='x')", "timeout"),

@@ -397,7 +397,14 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
             # where the path is still, also under a caller's jit (where t_final is traced once
             # it is an array): its four softplus terms do not cancel at a huge t_final
             t_final = min(t_final, float(still_from(p)))
-    x_end, v_end, _ = desired_tangential(p, jnp.asarray(t_final, jnp.result_type(float)))
+    return _twin(p, jnp.asarray(t_final, jnp.result_type(float)), model=model)
+
+
+# one compiled program per model and shapes (eagerly, its few hundred operations were each
+# compiled and dispatched on their own: 2-5 s at the first call with new shapes)
+@functools.partial(jax.jit, static_argnames=("model",))
+def _twin(p: Params, t_final, model: str) -> Twin:
+    x_end, v_end, _ = desired_tangential(p, t_final)
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)
     F_bias = jnp.zeros_like(ss.xi)
@@ -411,7 +418,7 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
         x, v, _ = desired_tangential(p, t)
         return surface_and_slope(p, x)[1] * v
 
-    ts = jnp.linspace(0.9 * t_final, t_final, 33, dtype=jnp.result_type(float))
+    ts = jnp.linspace(0.9 * t_final, t_final, 33)
     rate = jnp.max(jnp.abs(jax.vmap(surface_rate)(ts)), axis=0)
     lag = jnp.where(rate == 0, 0.0, jnp.abs(rate) * jnp.where(jnp.isfinite(ss.tau), ss.tau, jnp.inf))
     stable = loop_stable(p, model, t_final, ss.in_contact)

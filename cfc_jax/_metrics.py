@@ -306,6 +306,9 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     if not isinstance(rollout, Rollout):
         raise InputError(f"settled takes a cfc_jax.Rollout (what simulate returns), got {type(rollout).__name__}.")
     check_one_set(params, "settled", "give the parameters of the one run")
+    if not all(is_concrete(v) for v in jax.tree_util.tree_leaves(rollout)):
+        raise InputError("settled reads the run's values with NumPy: call it on a concrete Rollout, outside jit, vmap "
+                         "or grad (the sweep's settled metric is computed inside its program).")
     window, rtol = real_number("window", window), real_number("rtol", rtol)
     if not (0 < window <= 1 and rtol > 0 and np.isfinite(rtol)):
         raise InputError(f"settled: window must be in (0, 1] (a share of the run) and rtol a finite number > 0, "

@@ -168,6 +168,7 @@ CLI_REFUSALS = [
     (["simulate", "--set", "seed=-1"], ["seed"]),
     (["simulate", "--set", "seed=9223372036854775808"], ["seed must be below 2**63"]),
     (["simulate", "--set", "seed=3"], ["seed = 3 draws the measurement noise", "asks for none"]),
+    (["sweep", "--grid", "profile=1,2"], ["grid axis 'profile' is a choice"]),
     (["sweep", "--set", "seed=3", "--grid", "k_c=400,500"], ["seed = 3", "leave seed out"]),
     (["simulate", "--set", "control_period='1e-3'"], ["control_period", "number"]),
     (["simulate", "--set", "control_period=true"], ["control_period", "number"]),
@@ -259,6 +260,7 @@ TOML_REFUSALS = [
 # ------------------------------------------------------------------ rule 7: one line each
 # (Python expression, text the InputError's one line must hold)
 API_REFUSALS = [
+    ("jax.jit(lambda q: settled(simulate(q, t_final=0.05), q))(P)", "concrete Rollout"),
     ("rollout_metrics(P, model='reduced', integrator='rk4', dt=-1e-3, n_seg=10, save_every=10)", "dt must be"),
     ("rollout_metrics(P, model='reduced', integrator='rk4', dt=float('nan'), n_seg=10, save_every=10)", "dt must be"),
     ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt='auto')", "no step of at least"),

@@ -352,7 +352,9 @@ def _grid(scenario) -> dict:
 
 def _sweep_settings(args, scenario) -> dict:
     """``sweep``'s (and ``plan_sweep``'s) settings from the scenario and the options."""
-    return dict(model=scenario["model"], t_final=scenario["t_final"], dt=scenario.get("dt"),
+    # (dt = "auto", which simulate and optimize take, is the sweep's None: a step inside the grid's bound)
+    dt = scenario.get("dt")
+    return dict(model=scenario["model"], t_final=scenario["t_final"], dt=None if dt == "auto" else dt,
                 chunk_size=scenario.get("chunk_size"),
                 integrator=scenario["integrator"], **board_settings(scenario))
 

@@ -213,6 +213,8 @@ def resolve(raw: dict) -> dict:
     grid = {}
     for k, v in raw.get("grid", {}).items():
         if k not in ARRAY_FIELDS:
+            if k in FIELDS:  # (profile: a static choice, one program per profile)
+                raise ScenarioError(f"grid axis {k!r} is a choice, not a number: sweep one {k} per run (--set {k}=...).")
             raise ScenarioError(f"grid names an unknown parameter {k!r}." + _close(k, ARRAY_FIELDS))
         grid[k] = parse_axis(k, v)
         try:

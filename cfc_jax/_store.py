@@ -96,6 +96,43 @@ def check_store_folder(out) -> None:
         raise InputError(f"{chunks} is a file; out={out!r} is not a cfc_jax sweep folder.")
 
 
+def check_manifest(out: str, identity: dict) -> bool:
+    """Refuse a store in ``out`` whose manifest holds another identity, naming what differs
+    (read only: the command line asks before it writes anything); whether a manifest is there."""
+    manifest = os.path.join(out, "manifest.json")
+    if not os.path.exists(manifest):
+        return False
+    try:
+        with open(manifest, encoding="utf-8") as f:
+            old = json.load(f)
+        old_id = old["identity"]
+        if not isinstance(old_id, dict):
+            raise TypeError("identity is not a table")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{manifest} is damaged or not a cfc_jax sweep manifest ({type(e).__name__}: {e}); "
+                         "use another folder, or force=True (--force) to start over.") from None
+    if old_id != identity:
+        keys = sorted(k for k in set(old_id) | set(identity) if old_id.get(k) != identity.get(k))
+        detail = []
+        for k in keys:
+            if k in ("grid", "fixed", "code"):
+                a, b = old_id.get(k, {}), identity.get(k, {})
+                names = sorted(n for n in set(a) | set(b) if a.get(n) != b.get(n))
+                detail.append(f"{k} ({', '.join(names)})")
+            else:
+                detail.append(f"{k} ({old_id.get(k)!r} there, {identity.get(k)!r} now)")
+        hint = ""
+        if "xla_loop_kernels" in keys:
+            setting = ("on (cfc_jax.use_loop_kernels() before any JAX work)" if old_id.get("xla_loop_kernels")
+                   else "off (CFC_JAX_LOOP_KERNELS=0 in the environment)")
+            hint = f" To resume it, compile as it was: loop kernels {setting}."
+        raise InputError(
+            f"{out} holds a different sweep: it differs in {'; '.join(detail)}.{hint} "
+            "Use another folder, or force=True (--force) to start over."
+        )
+    return True
+
+
 def open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, force: bool, units: dict) -> str:
     """The store's ``chunks`` folder, made where it is new; ``force`` empties it first. A
     manifest of another identity is refused, naming what differs."""
@@ -109,36 +146,7 @@ def open_store(out: str, identity: dict, n_chunks: int, total: int, code: dict, 
         for name in ("manifest.json", "result.npz"):
             if os.path.exists(os.path.join(out, name)):
                 os.unlink(os.path.join(out, name))
-    if os.path.exists(manifest):
-        try:
-            with open(manifest, encoding="utf-8") as f:
-                old = json.load(f)
-            old_id = old["identity"]
-            if not isinstance(old_id, dict):
-                raise TypeError("identity is not a table")
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise InputError(f"{manifest} is damaged or not a cfc_jax sweep manifest ({type(e).__name__}: {e}); "
-                             "use another folder, or force=True (--force) to start over.") from None
-        if old_id != identity:
-            keys = sorted(k for k in set(old_id) | set(identity) if old_id.get(k) != identity.get(k))
-            detail = []
-            for k in keys:
-                if k in ("grid", "fixed", "code"):
-                    a, b = old_id.get(k, {}), identity.get(k, {})
-                    names = sorted(n for n in set(a) | set(b) if a.get(n) != b.get(n))
-                    detail.append(f"{k} ({', '.join(names)})")
-                else:
-                    detail.append(f"{k} ({old_id.get(k)!r} there, {identity.get(k)!r} now)")
-            hint = ""
-            if "xla_loop_kernels" in keys:
-                setting = ("on (cfc_jax.use_loop_kernels() before any JAX work)" if old_id.get("xla_loop_kernels")
-                       else "off (CFC_JAX_LOOP_KERNELS=0 in the environment)")
-                hint = f" To resume it, compile as it was: loop kernels {setting}."
-            raise InputError(
-                f"{out} holds a different sweep: it differs in {'; '.join(detail)}.{hint} "
-                "Use another folder, or force=True (--force) to start over."
-            )
-    else:
+    if not check_manifest(out, identity):
         write_json(manifest, {"identity": identity, "n_chunks": n_chunks, "n_combinations": total,
                               **units,
                               "provenance": code}, indent=1)

@@ -329,16 +329,23 @@ def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: floa
                      chunk, batch, tile, identity, code)
 
 
-def plan_everywhere(params: Params, grid: dict, out: str | None = None, **settings) -> SweepPlan:
+def plan_everywhere(params: Params, grid: dict, out: str | None = None, force: bool = False, **settings) -> SweepPlan:
     """``plan_sweep`` on every process of a multi-process run, refused on every process alike
     if any refuses (so none waits at a gather for one that has stopped), the plans compared
-    (one identity), and ``out`` checked by process 0, which alone touches the store."""
+    (one identity), and ``out`` checked by process 0, which alone touches the store: a store of
+    another sweep is refused here (unless ``force``), before anything is written."""
     if _processes.rank()[1] > 1:
         _processes.agree_devices()
     plan = _processes.shared(lambda: plan_sweep(params, grid, **settings), "sweep", lead_only=False)
     if _processes.rank()[1] > 1:
         _processes.agree(plan.identity_text, "sweep")
-    _processes.shared(lambda: None if out is None else _store.check_store_folder(out), "sweep")
+    def check_out():
+        if out is not None:
+            _store.check_store_folder(out)
+            if not force:
+                _store.check_manifest(out, plan.identity)
+
+    _processes.shared(check_out, "sweep")
     return plan
 
 
@@ -530,7 +537,7 @@ def _sweep(params, grid, model, t_final, dt, chunk_size, devices, out, integrato
     progress, force = flag("progress", progress, none_ok=True), flag("force", force)
     if out is not None and not (isinstance(out, (str, os.PathLike)) and os.fspath(out)):
         raise InputError(f"out must be a folder path (a str or os.PathLike) or None, got {out!r}.")
-    plan = plan_everywhere(params, grid, out, model=model, t_final=t_final, dt=dt, chunk_size=chunk_size,
+    plan = plan_everywhere(params, grid, out, force, model=model, t_final=t_final, dt=dt, chunk_size=chunk_size,
                            devices=devices, integrator=integrator, n_save=n_save, check_stability=check_stability,
                            board=board, key=key)
     lead = _processes.rank()[0] == 0  # the process that reads and writes the store

@@ -233,9 +233,9 @@ def test_sweep_killed_and_rerun_equals_uninterrupted(run, tmp_path):
         for k in a.files:
             if k.startswith("metric:"):
                 np.testing.assert_array_equal(a[k], b[k])
-    # a different grid for the same folder is refused before computing
+    # a different grid for the same folder is refused before computing (by its store, which names the axis)
     other = [a if a != "k_k=0:5000:16" else "k_k=0:6000:16" for a in SWEEP]
-    _refused(run(*other, "--out", str(out)), "another scenario")
+    _refused(run(*other, "--out", str(out)), "holds a different sweep: it differs in grid (k_k)")
     # a damaged chunk names the file; --force recomputes
     chunk = out / "sweep" / "chunks" / "000003.npz"
     chunk.write_bytes(chunk.read_bytes()[:100])

@@ -127,7 +127,8 @@ def precheck(args, raw, scenario) -> None:
         for m in simulate_models(args, raw, scenario):
             _precheck_simulate(p, scenario, m)
     if args.command == "sweep":  # the sweep's own checks, nothing computed or written
-        plan_everywhere(p, _grid(scenario), out=os.path.join(args.out, "sweep"), **_sweep_settings(args, scenario))
+        plan_everywhere(p, _grid(scenario), out=os.path.join(args.out, "sweep"), force=args.force,
+                        **_sweep_settings(args, scenario))
     if args.command == "optimize":  # with the forward run at the start gains: all diverging is refused here
         check_start(plan_optimize(**_optimize_settings(scenario)))
 

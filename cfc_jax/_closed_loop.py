@@ -33,7 +33,7 @@ from ._checks import check_choice, reals
 from ._controller import ForceControl, combined_force_control, tangential_reference
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params, k_e_hat, takes_params
-from ._trajectory import desired_force, desired_tangential
+from ._trajectory import desired_force, desired_tangential, path_at
 
 
 class ReducedState(NamedTuple):
@@ -78,7 +78,7 @@ def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
 
 def reduced(p: Params, t, x: ReducedState):
     """Reduced closed loop: eq (39) tangentially, eq (45) solved for ``c_n'`` normally."""
-    pos_d, vel_d, acc_d = desired_tangential(p, t)
+    pos_d, vel_d, acc_d = path_at(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
     a_tau = tangential_reference(p, pos_d, vel_d, acc_d, x.c_tau, x.v_tau)  # eq (39)
     s, s_x = surface_and_slope(p, x.c_tau)
@@ -170,7 +170,7 @@ class ControlTerms(NamedTuple):
 def control_terms(p: Params, t, m: Measurement, tr: Trig) -> ControlTerms:
     """Eqs (23)-(30) up to the model-based torques (see ``control_law``)."""
     k_hat = k_e_hat(p)
-    pos_d, vel_d, acc_d = desired_tangential(p, t)
+    pos_d, vel_d, acc_d = path_at(p, t)
     F_d, F_d_dot, _ = desired_force(p, t)
     c_tau, c_n = arm.tool_position(p, tr)
     j11, j12, j21, j22 = arm.jacobian(p, tr)

@@ -85,6 +85,15 @@ def _hurwitz(c):
 PATH_SAMPLES = 33  # points of the path at which the arm's inertia is taken (``modes``, ``loop_stable``)
 
 
+def _contact_quartic(k_FP, k_FV, k_k, k_c, k_e, w, z, m, m_hat, ratio) -> list:
+    """The in-contact normal loop's characteristic quartic (highest power first) with the force
+    filter, the plant's inertia ``m``, the controller's ``m_hat`` and ``ratio = k_e / k_e_hat``
+    (the module's docstring); NumPy or traced values."""
+    K = k_FP * k_e + k_k
+    return [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c + w**2 * (m - ratio * m_hat),
+            (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
+
+
 def loop_stable(p: Params, model: str, t_final, in_contact_end):
     """Whether the normal loop is linearly stable over a run of ``t_final`` [s]: in contact at
     ``PATH_SAMPLES`` points of the path (the tool presses from the start; the full model's
@@ -101,8 +110,7 @@ def loop_stable(p: Params, model: str, t_final, in_contact_end):
 
     def in_contact(x):
         m, m_hat, _ = _mass_at(p, x)
-        return _hurwitz([m, 2 * z * w * m + p.k_c, K + 2 * z * w * p.k_c + w**2 * (m - ratio * m_hat),
-                         c * w**2 + 2 * z * w * K, K * w**2])
+        return _hurwitz(_contact_quartic(p.k_FP, p.k_FV, p.k_k, p.k_c, p.k_e, w, z, m, m_hat, ratio))
 
     def off_contact(x):
         return _hurwitz([_mass_at(p, x)[0], p.k_c, p.k_k])
@@ -179,9 +187,7 @@ def _modes(p: Params, model: str, t_final: float, sampled: bool) -> list[tuple[c
     w, z = _np(p.w_f), _np(p.zeta_f)
     ratio = 1.0 - one_minus_r  # k_e / k_e_hat
     for m, m_h in ends():
-        quartic = [m, 2 * z * w * m + k_c, K + 2 * z * w * k_c + w**2 * (m - ratio * m_h),
-                   (k_FV * k_e + k_c) * w**2 + 2 * z * w * K, K * w**2]
-        for r in _roots(quartic):
+        for r in _roots(_contact_quartic(k_FP, k_FV, k_k, k_c, k_e, w, z, m, m_h, ratio)):
             out.append((complex(r), f"normal, in contact, force filter, m = {m:.3g} kg"))
         for r in _roots([m, k_c, k_k]):
             out.append((complex(r), f"normal, off contact, m = {m:.3g} kg"))

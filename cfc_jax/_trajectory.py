@@ -31,7 +31,14 @@ def desired_tangential(p: Params, t):
     # evaluated where the path is still, the sum of its four softplus terms does not cancel to
     # nothing at a huge t (also a traced one: jax.jit(desired_tangential)(p, 1e17)); before that
     # time the minimum is t itself, bit for bit
-    t = jnp.minimum(t, still_from(p))
+    return path_at(p, jnp.minimum(t, still_from(p)))
+
+
+def path_at(p: Params, t):
+    """``desired_tangential`` without the clamp, for the closed loop's step: a run's t stays
+    below ``MAX_STEPS`` steps, where the cancellation costs below 1e-9 m, and the clamp would
+    add 390 of the reduced model's 2579 compiled operations where every field is traced (an
+    optimization's program; ``jax.jit(...).lower(...).compile().as_text()``)."""
     pos = vel = acc = 0.0
     for t_c, sign in ((p.t_c1, 1.0), (p.t_c2, -1.0), (p.t_c4, 1.0), (p.t_c3, -1.0)):
         z = p.w_tau * (t - t_c)

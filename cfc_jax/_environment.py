@@ -84,7 +84,7 @@ def _branch(eps, smooth, exact):
 
 
 @takes_params
-@reals("d")
+@reals("d", finite=True)
 def contact(p: Params, d):
     r"""Normal force and contact indicator for the penetration ``d = c_n - s`` [m].
 

@@ -263,8 +263,8 @@ API_REFUSALS = [
     ("jax.jit(lambda q: settled(simulate(q, t_final=0.05), q))(P)", "concrete Rollout"),
     ("rollout_metrics(P, model='reduced', integrator='rk4', dt=-1e-3, n_seg=10, save_every=10)", "dt must be"),
     ("rollout_metrics(P, model='reduced', integrator='rk4', dt=float('nan'), n_seg=10, save_every=10)", "dt must be"),
-    ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt='auto')", "no step of at least"),
-    ("simulate(P.replace(k_c=1e-320), t_final=1.0, dt=1e-3)", "No step integrates it"),
+    ("simulate(P.replace(k_c=1e-300), t_final=1.0, dt='auto')", "no step of at least"),
+    ("simulate(P.replace(k_c=1e-300), t_final=1.0, dt=1e-3)", "No step integrates it"),
     ("start_processes(timeout='x')", "timeout"),
     ("start_processes(timeout=float('nan'))", "timeout"),
     ("start_processes('localhost:70000', 2, 0)", "port"),
@@ -383,6 +383,11 @@ API_REFUSALS = [
     ("jax.vmap(lambda c: check_workspace(P.replace(c0=c), 1.0))(jnp.array([0.22, 0.5]))", "concrete"),
     ("settled(R, Q.replace(F_end=np.array([-10.0, -1000.0])))", "batched"),
     ("rest_bias(P, float('nan'), 0.0)", "c_tau_d"),
+    # a fourth pass
+    ("contact(P, float('nan'))", "d must be finite"),
+    ("contact(P, -float('inf'))", "d must be finite"),
+    ("P.replace(k_c=1e-320)", "k_c = 9.99989e-321 is below the smallest normal"),
+    ("P.replace(eps_contact=np.array([0.0, 1e-310]))", "eps_contact"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -440,6 +440,15 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
         with pytest.raises(InputError, match="t overflows float32"):
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
+@pytest.mark.parametrize("field, value", [("k_c", 1e-40), ("eps_contact", [0.0, 1e-39]), ("h", -1e-45)])
+def test_rule5_a_nonzero_field_that_float32_computes_as_zero_is_refused_naming_it(field, value):
+    from helpers import enable_x64
+
+    with enable_x64(False):
+        with pytest.raises(InputError, match=f"Params.{field} = .* below the smallest normal float32"):
+            cfc_jax.paper_params(**{field: value})
+        assert float(np.max(getattr(cfc_jax.paper_params(**{field: np.float64(1e-30)}), field))) > 0
+
 
 def test_rule5_a_tracking_cost_over_no_finite_sample_is_nan_and_its_derivative_set_aside_is_zero():
     p = cfc_jax.paper_params()

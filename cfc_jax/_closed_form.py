@@ -41,7 +41,7 @@ import numpy as np
 from ._arm import TWO_LINK as arm
 from ._checks import InputError, check_choice, is_concrete, reals, seconds, whole_number
 from ._environment import surface_and_slope
-from ._params import Params, takes_params, xi_0
+from ._params import Params, broadcasting, takes_params, xi_0
 from ._stability import loop_stable
 from ._trajectory import desired_tangential, still_from
 from ._workspace import path_in_workspace
@@ -101,6 +101,7 @@ def _regimes(p: Params, h, F_bias=0.0):
 
 @takes_params
 @reals("h", "F_bias", finite=True)
+@broadcasting("h", "F_bias")
 @jax.jit
 def contact_margin(p: Params, h=None, F_bias=0.0):
     """``N = xi_0 (k_FP k_e + k_k) - k_k h + k_FP F_end (1 - k_e / k_e_hat) + F_bias`` [N]: contact
@@ -112,6 +113,7 @@ def contact_margin(p: Params, h=None, F_bias=0.0):
 
 @takes_params
 @reals("c_tau_d", "c_n", finite=True)
+@broadcasting("c_tau_d", "c_n")
 def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     r"""``F_bias`` [N] of an arm model error for the tool held at rest at ``c_tau_d`` [m] (the
     desired position) and height ``c_n`` [m].
@@ -147,6 +149,7 @@ def _rest_bias(p: Params, c_tau_d, c_n, iterations: int):
 
 @takes_params
 @reals("h", "F_bias", finite=True)
+@broadcasting("h", "F_bias")
 @jax.jit
 def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     """Closed-form steady state in a defect of depth ``h`` (default ``p.h``), for any ``k_FP``,
@@ -221,6 +224,7 @@ def _response(p: Params, h, xi_init):
 
 @takes_params
 @reals("t", "h", "xi_init", finite=True)
+@broadcasting("t", "h", "xi_init")
 def closed_form(p: Params, t, h=None, xi_init=None) -> ClosedForm:
     r"""Time response of the reduced normal loop, cases 1-3 of section 4.
 
@@ -269,6 +273,7 @@ def _closed_form(p: Params, t, h, xi_init) -> ClosedForm:
 
 @takes_params
 @reals("h", finite=True)
+@broadcasting("h")
 @jax.jit
 def edge_jump(p: Params, h=None):
     r"""``xi`` just after a sharp step of the surface by ``h`` [m], met in the flat steady
@@ -292,6 +297,7 @@ def edge_jump(p: Params, h=None):
 
 @takes_params
 @reals("h", "xi_init", finite=True)
+@broadcasting("h", "xi_init")
 @jax.jit
 def peak_rate(p: Params, h=None, xi_init=None):
     """Largest ``|xi'|`` [m/s] after a sharp defect edge of depth ``h``, starting from
@@ -330,6 +336,7 @@ def _path_time(p: Params, x, t_hi):
 
 @takes_params
 @reals("t_final", finite=True)
+@broadcasting("t_final")
 @jax.jit
 def sharp_edge(p: Params, t_final=10.0):
     """Whether ``peak_rate`` is the peak rate a run of ``t_final`` [s] shows in the defect

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import warnings
 from typing import Any
 
@@ -299,6 +300,32 @@ def takes_params(fn):
         return fn(p, *args, **kwargs)
 
     return checked
+
+
+def broadcasting(*names: str):
+    """Decorate a function of ``(p: Params, ...)`` that broadcasts its arguments ``names``
+    against the parameters' fields: shapes that do not broadcast together are refused in one
+    line naming them (before JAX's ``TypeError`` from deep inside)."""
+
+    def wrap(fn):
+        sig = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def checked(p, *args, **kwargs):
+            given = sig.bind(p, *args, **kwargs).arguments
+            shapes = {f"params.{k}": np.shape(getattr(p, k)) for k in ARRAY_FIELDS}
+            shapes.update({n: np.shape(given[n]) for n in names if given.get(n) is not None})
+            try:
+                np.broadcast_shapes(*shapes.values())
+            except ValueError:
+                shown = ", ".join(f"{k} {s}" for k, s in shapes.items() if s != ())
+                raise InputError(f"{fn.__name__}: shapes that do not broadcast together: {shown} (NumPy's rules; "
+                                 "for every pair, index one with [:, None]).") from None
+            return fn(p, *args, **kwargs)
+
+        return checked
+
+    return wrap
 
 
 def check_one_set(p: Params, what: str, batch_hint: str, concrete: bool = False) -> None:

@@ -274,6 +274,21 @@ def _check_joint(p: Params) -> None:
     if all(is_concrete(v) for v in (a1, a2, a3)):
         if not np.all(np.asarray(a1) * np.asarray(a3) > np.asarray(a2) ** 2):
             raise InputError("Params.a2 too large: the inertia matrix (eq 65) needs a1 a3 > a2^2.")
+    # the contact regime's coefficients k_FP k_e and k_FV k_e (eqs 53, 61) and the terms they
+    # multiply (h, F_end, xi) must stay finite in the working precision; 1e-12 of its largest
+    # number leaves room for those factors (k_FP = 1e306 made every closed form NaN)
+    top = float(jnp.finfo(jnp.result_type(float)).max) * 1e-12
+    for gain in ("k_FP", "k_FV"):
+        g, k_e = getattr(p, gain), p.k_e
+        if is_concrete(g) and is_concrete(k_e):
+            with np.errstate(over="ignore"):
+                prod = np.abs(np.asarray(g, dtype=float)) * np.abs(np.asarray(k_e, dtype=float))
+            if np.any(prod > top):
+                i = np.unravel_index(np.argmax(prod), prod.shape)
+                gi, ki = np.broadcast_arrays(np.asarray(g, dtype=float), np.asarray(k_e, dtype=float))
+                raise InputError(f"Params.{gain} * k_e = {gi[i]:g} * {ki[i]:g} is beyond what "
+                                 f"{jnp.result_type(float)} computes the contact loop with (eqs 53, 61; at most "
+                                 f"{top:.3g}): give a smaller {gain} or k_e.")
 
 
 def check_field_names(fields) -> None:

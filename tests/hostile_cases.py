@@ -392,6 +392,9 @@ API_REFUSALS = [
     ("steady_state(P.replace(k_c=np.ones(3) * 500), h=np.zeros(2))", "params.k_c (3,), h (2,)"),
     ("peak_rate(P.replace(k_c=np.ones(3) * 500), xi_init=np.zeros(2))", "do not broadcast"),
     ("rest_bias(P.replace(arm_error=np.ones(3) * 0.1), np.ones(2) * 0.2, 0.0)", "do not broadcast"),
+    ("P.replace(k_FP=1e306)", "k_FP * k_e = 1e+306 * 1000"),
+    ("P.replace(k_FV=np.array([1.0, 1e300]))", "k_FV * k_e"),
+    ("P.replace(k_e=1e300, k_FV=1.0)", "k_FP * k_e = 1 * 1e+300"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

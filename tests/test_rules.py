@@ -440,6 +440,21 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
         with pytest.raises(InputError, match="t overflows float32"):
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
+@pytest.mark.parametrize("gains", [dict(k_FP=1e200), dict(k_FV=1e200), dict(k_FP=1e290, k_FV=1e290),
+                                   dict(k_FP=1e-300), dict(k_FV=1e-300)])
+def test_rule5_the_closed_forms_are_finite_for_gains_far_from_their_range(gains):
+    """Gains up to where k_FP k_e or k_FV k_e stays 1e-12 below float64's largest number (larger
+    ones are refused): every closed form finite, and the steady state the one its limit gives
+    (force control alone for a huge k_FP: F_en = F_end)."""
+    p = cfc_jax.paper_params(**gains)
+    s = cfc_jax.steady_state(p)
+    c = cfc_jax.closed_form(p, np.array([0.0, 0.5, 5.0, 1e6]))
+    for v in (*s, *c, cfc_jax.peak_rate(p), cfc_jax.edge_jump(p), cfc_jax.contact_margin(p)):
+        assert np.all(np.isfinite(np.asarray(v, dtype=float))), (gains, v)
+    if gains.get("k_FP", 0) > 1e100:
+        assert float(s.F_en) == pytest.approx(float(p.F_end), rel=1e-12)
+
+
 @pytest.mark.parametrize("field, value", [("k_c", 1e-40), ("eps_contact", [0.0, 1e-39]), ("h", -1e-45)])
 def test_rule5_a_nonzero_field_that_float32_computes_as_zero_is_refused_naming_it(field, value):
     from helpers import enable_x64

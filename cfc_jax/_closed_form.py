@@ -44,7 +44,7 @@ from ._environment import surface_and_slope
 from ._params import Params, broadcasting, takes_params, xi_0
 from ._stability import loop_stable
 from ._trajectory import desired_tangential, still_from
-from ._workspace import path_in_workspace
+from ._workspace import check_point, path_in_workspace
 
 # The public forms are jit-compiled: called eagerly, each of their few dozen jnp operations
 # was compiled and dispatched on its own (about 40 small compiles, ~1 s, at a first call with
@@ -127,7 +127,9 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     ``F_bias = g_n - (A_hat_12 / A_hat_11) g_tau`` (eq 31 with the residual). Zero without
     arm mismatch.
     """
-    return _rest_bias(p, c_tau_d, c_n, whole_number("iterations", iterations, minimum=0))
+    iterations = whole_number("iterations", iterations, minimum=0)
+    check_point(p, c_tau_d, c_n, "rest_bias")
+    return _rest_bias(p, c_tau_d, c_n, iterations)
 
 
 @functools.partial(jax.jit, static_argnames="iterations")

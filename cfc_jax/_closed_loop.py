@@ -34,6 +34,7 @@ from ._controller import ForceControl, combined_force_control, tangential_refere
 from ._environment import contact, friction_force, friction_sign, surface, surface_and_slope
 from ._params import Params, k_e_hat, takes_params
 from ._trajectory import desired_force, desired_tangential, path_at
+from ._workspace import check_point
 
 
 class ReducedState(NamedTuple):
@@ -340,6 +341,7 @@ def initial_state(p: Params, model: str):
     c_n = jnp.zeros_like(pos_d)
     if model == "reduced":
         return ReducedState(pos_d, vel_d, c_n)
+    check_point(p, pos_d, c_n, "initial_state")
     q1, q2 = arm.inverse_kinematics(p, pos_d, c_n)
     tr = arm.kinematics(q1, q2)
     w1, w2 = arm.jacobian_solve(p, tr, vel_d, 0.0 * vel_d)

@@ -90,3 +90,26 @@ def path_in_workspace(p: Params, t_final, min_sin: float = 1e-2):
         return ok
 
     return jnp.all(jax.vmap(reachable)(x_all), axis=0)
+
+
+def check_point(p: Params, c_tau, c_n, what: str, min_sin: float = 1e-2) -> None:
+    """Refuse a tool position ``(c_tau, c_n)`` [m] (concrete; arrays broadcast with ``p``'s
+    fields) that the two-link arm cannot reach, or reaches only within ``min_sin`` of a singular
+    configuration, where its inverse kinematics and Jacobian (eqs 65-73) are NaN or infinite.
+    Traced values pass (``path_in_workspace`` is the traceable test)."""
+    if not all(is_concrete(v) for v in (c_tau, c_n, p.l1, p.l2)):
+        return
+    x, y, l1, l2 = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (c_tau, c_n, p.l1, p.l2)))
+    with np.errstate(all="ignore"):
+        c = (x**2 + y**2 - l1**2 - l2**2) / (2 * l1 * l2)
+        s = np.sqrt(np.maximum(0.0, 1.0 - c**2))
+    bad = ~(np.abs(c) < 1.0) | (s < min_sin)
+    if np.any(bad):
+        i = np.unravel_index(int(np.argmax(bad)), bad.shape) if bad.ndim else ()
+        r = np.hypot(x[i], y[i])
+        where = f"{what}: the tool at (c_tau, c_n) = ({x[i]:.4g}, {y[i]:.4g}) m, {r:.4g} m from the arm's base,"
+        if not abs(c[i]) <= 1.0:
+            raise InputError(f"{where} is out of its reach ({abs(l1[i] - l2[i]):.4g} to {l1[i] + l2[i]:.4g} m; check "
+                             "c0, l1, l2).")
+        raise InputError(f"{where} puts the arm {'stretched' if c[i] > 0 else 'folded'} (|sin(q2 - q1)| = {s[i]:.2g} "
+                         f"< {min_sin:g}), where its Jacobian cannot be inverted (check c0, l1, l2).")

@@ -395,6 +395,10 @@ API_REFUSALS = [
     ("P.replace(k_FP=1e306)", "k_FP * k_e = 1e+306 * 1000"),
     ("P.replace(k_FV=np.array([1.0, 1e300]))", "k_FV * k_e"),
     ("P.replace(k_e=1e300, k_FV=1.0)", "k_FP * k_e = 1 * 1e+300"),
+    ("rest_bias(P, 5.0, 0.0)", "out of its reach"),
+    ("rest_bias(P, np.array([0.2, 0.0]), 0.0)", "folded"),
+    ("rest_bias(P, 0.44, 0.0)", "stretched"),
+    ("initial_state(P.replace(c0=5.0), 'full')", "initial_state: the tool at (c_tau, c_n) = (5, 0) m"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

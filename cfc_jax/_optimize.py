@@ -663,27 +663,40 @@ def _first_iterate(plan: OptimizePlan):
 
 def check_start(plan: OptimizePlan, optimizer=None) -> None:
     """Refuse (``InputError``) an optimization whose every scenario diverges at the start
-    gains, as ``optimize_gains`` would, before anything is written: the command line's
-    precheck. Its forward program is the one ``optimize_gains`` then reuses."""
+    gains, or whose checkpoint file cannot be resumed, as ``optimize_gains`` would, before
+    anything is written: the command line's precheck. Its forward program is the one
+    ``optimize_gains`` then reuses."""
+    programs = _Programs(plan, optimizer)
+    x = _first_iterate(plan)
+    _saved_run(plan, programs, x, strongly_typed(programs.opt.init(x)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CfcWarning)  # optimize_gains warns of the set-aside ones itself
-        _set_aside(plan, _Programs(plan, optimizer), _first_iterate(plan))
+        _set_aside(plan, programs, x)
+
+
+def _saved_run(plan: OptimizePlan, programs: _Programs, x, state) -> tuple[dict | None, str]:
+    """The checkpoint file's progress if there is one (refused if it belongs to another
+    optimization or holds more steps than ``plan.steps``), and the identity it is keyed on."""
+    leaves, treedef = jax.tree_util.tree_flatten(state)
+    ident = _identity(plan.params, plan.cost, plan.gains, plan.model, plan.scenarios, plan.t_final, plan.dt,
+                      plan.save_every, plan.aggregate, plan.cvar_alpha, plan.mode, plan.bounds, programs.opt,
+                      str(treedef), plan.board_items())
+    if plan.checkpoint is None or not os.path.exists(plan.checkpoint):
+        return None, ident
+    saved = _load_checkpoint(plan.checkpoint, ident, treedef, len(leaves))
+    if saved["step"] > plan.steps:
+        raise InputError(f"checkpoint file {plan.checkpoint} holds {saved['step']} steps, more than "
+                         f"steps={plan.steps}.")
+    return saved, ident
 
 
 def _start(plan: OptimizePlan, programs: _Programs) -> tuple[_Progress, str]:
     """The first iterate (or the checkpoint's), and the identity a checkpoint is keyed on."""
     x = _first_iterate(plan)
     state = strongly_typed(programs.opt.init(x))
+    saved, ident = _saved_run(plan, programs, x, state)
     run = _Progress(x, state, _set_aside(plan, programs, x))
-    leaves, treedef = jax.tree_util.tree_flatten(state)
-    ident = _identity(plan.params, plan.cost, plan.gains, plan.model, plan.scenarios, plan.t_final, plan.dt,
-                      plan.save_every, plan.aggregate, plan.cvar_alpha, plan.mode, plan.bounds, programs.opt,
-                      str(treedef), plan.board_items())
-    if plan.checkpoint is not None and os.path.exists(plan.checkpoint):
-        saved = _load_checkpoint(plan.checkpoint, ident, treedef, len(leaves))
-        if saved["step"] > plan.steps:
-            raise InputError(f"checkpoint file {plan.checkpoint} holds {saved['step']} steps, more than "
-                             f"steps={plan.steps}.")
+    if saved is not None:
         run = _Progress(jnp.asarray(saved["x"]), saved["state"], jnp.asarray(saved["exclude"]),
                         jnp.asarray(saved["value"]), jnp.asarray(saved["grad"]), float(saved["healthy"]),
                         saved["step"], saved["losses"], saved["hist"])

@@ -277,9 +277,14 @@ def test_optimize_killed_and_rerun_equals_uninterrupted(run, tmp_path):
     before = (out / "summary.json").read_text()
     _refused(run(*OPTIMIZE, "--out", str(out)), "already holds these results")
     assert (out / "summary.json").read_text() == before
+    # an interrupted folder whose checkpoint cannot be resumed: refused before VERSION or
+    # scenario.toml is rewritten
     (out / "optimize_checkpoint.npz").write_bytes(b"")
     os.unlink(out / "summary.json")
+    (out / "VERSION").write_text("the version that wrote the checkpoint\n")
+    before = {f: (out / f).read_bytes() for f in ("VERSION", "scenario.toml")}
     _refused(run(*OPTIMIZE, "--out", str(out)), "optimize_checkpoint.npz cannot be resumed")
+    assert {f: (out / f).read_bytes() for f in before} == before
 
 
 def test_reproduce_reports_a_failing_script_in_one_line(run, tmp_path, monkeypatch):

@@ -130,7 +130,10 @@ def precheck(args, raw, scenario) -> None:
         plan_everywhere(p, _grid(scenario), out=os.path.join(args.out, "sweep"), force=args.force,
                         **_sweep_settings(args, scenario))
     if args.command == "optimize":  # with the forward run at the start gains: all diverging is refused here
-        check_start(plan_optimize(**_optimize_settings(scenario)))
+        # and a checkpoint of this folder that cannot be resumed (--force deletes it)
+        ck = os.path.join(args.out, "optimize_checkpoint.npz")
+        ck = ck if os.path.lexists(ck) and not args.force else None
+        check_start(plan_optimize(**_optimize_settings(scenario), checkpoint=ck))
 
 
 def _precheck_simulate(p, scenario, model: str) -> None:

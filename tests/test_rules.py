@@ -153,6 +153,18 @@ def test_rule2_scenario_files_refuse_values_that_are_not_real_numbers(cli, tmp_p
     assert not out.exists()
 
 
+def test_rule2_the_command_line_checks_values_in_the_precision_they_run_in():
+    """In a fresh interpreter (JAX in float32 until the command line asks for float64): a value
+    that only float64 holds is taken by a float64 command and refused by a --float32 one."""
+    from helpers import run_cli
+
+    for argv, rc, said in ((["--set", "k_k=1e39", "--set", "h=-1e-40"], 0, "k_k = 1e+39"),
+                           (["--float32", "--set", "k_k=1e39"], 2, "overflows float32"),
+                           (["--float32", "--set", "h=-1e-40"], 2, "below the smallest normal float32")):
+        proc = run_cli("simulate", "--print-config", *argv)
+        assert proc.returncode == rc and said in proc.stdout + proc.stderr, (argv, proc.stdout, proc.stderr)
+
+
 # ------------------------------------------------------------------ rule 7
 
 @pytest.mark.parametrize("expr,needle", cases.API_REFUSALS, ids=[e for e, _ in cases.API_REFUSALS])

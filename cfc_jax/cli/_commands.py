@@ -57,6 +57,7 @@ def scenario_from_args(args):
         raw["chunk_size"] = args.chunk_size
     if getattr(args, "float32", False):  # recorded, so that --config out/scenario.toml reruns in it
         raw["dtype"] = "float32"
+    set_precision(args, raw)  # the values are checked in the precision they will run in
     return raw, resolve(raw)
 
 

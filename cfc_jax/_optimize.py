@@ -21,7 +21,9 @@ import hashlib
 import json
 import math
 import os
+import re
 import time
+import types
 import warnings
 import zipfile
 from collections.abc import Callable
@@ -296,9 +298,12 @@ def _check_bounds(bounds, gains) -> dict:
     return bounds
 
 
-def _value_text(v) -> str:
-    """``v`` as text that changes with every one of its values: an array by its dtype, shape
-    and a hash of its bytes (``repr`` elides arrays of more than 1000 elements)."""
+def _value_text(v, depth: int = 0) -> str:
+    """``v`` as text that changes with every one of its values and with nothing else: an array
+    by its dtype, shape and a hash of its bytes (``repr`` elides arrays of more than 1000
+    elements); a function or code object by its code and what it is bound to (``_fingerprint``),
+    never by its address, which differs from process to process (an optax optimizer's update
+    closes over the functions of its chain)."""
     if isinstance(v, (np.ndarray, np.generic, jax.Array)):
         try:
             a = np.ascontiguousarray(np.asarray(v))
@@ -306,10 +311,21 @@ def _value_text(v) -> str:
             return repr(v)
         return f"array({a.dtype}, {a.shape}, {hashlib.sha256(a.tobytes()).hexdigest()[:16]})"
     if isinstance(v, (list, tuple)):
-        return f"{type(v).__name__}({', '.join(_value_text(x) for x in v)})"
+        return f"{type(v).__name__}({', '.join(_value_text(x, depth) for x in v)})"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k!r}: {_value_text(x)}" for k, x in sorted(v.items(), key=lambda kv: repr(kv[0]))) + "}"
-    return repr(v)
+        return "{" + ", ".join(f"{k!r}: {_value_text(x, depth)}"
+                               for k, x in sorted(v.items(), key=lambda kv: repr(kv[0]))) + "}"
+    if isinstance(v, types.CodeType):
+        return (f"code({v.co_name}, {hashlib.sha256(v.co_code).hexdigest()[:16]}, "
+                f"{_value_text((v.co_consts, v.co_names), depth)})")
+    if callable(v) and not isinstance(v, type) and depth < _MAX_DEPTH:
+        return _fingerprint(v, depth + 1)
+    return _ADDRESS.sub("", repr(v))
+
+
+# how deep functions closing over functions are followed (a recursive closure ends there)
+_MAX_DEPTH = 8
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
 
 def _is_data(v) -> bool:
@@ -317,19 +333,19 @@ def _is_data(v) -> bool:
         isinstance(v, (list, tuple)) and all(_is_data(x) for x in v))
 
 
-def _fingerprint(fn) -> str:
+def _fingerprint(fn, depth: int = 0) -> str:
     """Stable across processes: module, name and compiled code of a function (not its address),
     with what it is bound to (a ``functools.partial``'s function and arguments, a callable
     object's attributes, the values it closes over, its defaults and the numbers and arrays
     it reads from its module's globals)."""
     if isinstance(fn, functools.partial):
-        bound = _value_text((fn.args, sorted((fn.keywords or {}).items())))
-        return f"partial({_fingerprint(fn.func)}):{hashlib.sha256(bound.encode()).hexdigest()[:16]}"
+        bound = _value_text((fn.args, sorted((fn.keywords or {}).items())), depth)
+        return f"partial({_fingerprint(fn.func, depth)}):{hashlib.sha256(bound.encode()).hexdigest()[:16]}"
     code = getattr(fn, "__code__", None)
     if code is None:
-        state = _value_text(sorted(vars(fn).items())) if hasattr(fn, "__dict__") else ""
+        state = _value_text(sorted(vars(fn).items()), depth) if hasattr(fn, "__dict__") else ""
         call = getattr(type(fn), "__call__", None)
-        inner = _fingerprint(call) if getattr(call, "__code__", None) is not None else ""
+        inner = _fingerprint(call, depth) if getattr(call, "__code__", None) is not None else ""
         h = hashlib.sha256((state + inner).encode()).hexdigest()[:16]
         return f"{type(fn).__module__}.{type(fn).__qualname__}:{h}"
     # the values it closes over, its defaults and the data globals it reads: the same lambda
@@ -337,7 +353,7 @@ def _fingerprint(fn) -> str:
     bound = [getattr(c, "cell_contents", None) for c in (getattr(fn, "__closure__", None) or ())]
     env = getattr(fn, "__globals__", {})
     read = sorted((n, env[n]) for n in code.co_names if n in env and _is_data(env[n]))
-    extra = _value_text((code.co_consts, code.co_names, bound, getattr(fn, "__defaults__", None), read))
+    extra = _value_text((code.co_consts, code.co_names, bound, getattr(fn, "__defaults__", None), read), depth)
     h = hashlib.sha256(code.co_code + extra.encode()).hexdigest()[:16]
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}:{h}"
 

@@ -625,6 +625,29 @@ def test_rule4_an_optimization_reads_the_cost_globals_of_now_not_of_its_first_ca
     assert b == pytest.approx(1e-3 * a, rel=1e-12)
 
 
+FINGERPRINTS = """
+import optax, cfc_jax
+from cfc_jax._optimize import _fingerprint
+for opt in (cfc_jax.adam_optimizer(10), optax.adam(1e-2), optax.adam(2e-2), optax.chain(optax.clip(1.0), optax.sgd(0.1))):
+    print(_fingerprint(opt.update))
+"""
+
+
+def test_rule4_a_checkpoint_of_any_optax_optimizer_is_keyed_alike_in_every_process():
+    """The identity of an optimizer (in a checkpoint's key) is the same in a fresh interpreter,
+    where its functions lie at other addresses, and differs with its settings."""
+    import contextlib
+    import io
+
+    from helpers import run_python
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        exec(FINGERPRINTS, {})
+    here, there = buf.getvalue().split(), run_python(FINGERPRINTS).stdout.split()
+    assert here == there and len(here) == 4 and len(set(here)) == 4
+
+
 def test_rule3_the_path_is_where_it_ends_at_any_time():
     p = cfc_jax.paper_params()
     end = float(cfc_jax.desired_tangential(p, 100.0)[0])

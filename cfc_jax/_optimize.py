@@ -41,7 +41,15 @@ from ._closed_loop import MODELS
 from ._costs import AGGREGATES, TrackingCost, check_names, make_loss, start_gains
 from ._io import CfcWarning, Progress, code_version, write_npz
 from ._params import ARRAY_FIELDS, Params, with_fields
-from ._planning import check_scale, check_unbatched, plan_steps, resolve_dt, reverse_checkpoint
+from ._planning import (
+    REDUCED_LEAVES_OUT,
+    check_scale,
+    check_unbatched,
+    plan_steps,
+    resolve_dt,
+    reverse_checkpoint,
+    warn_reduced_limits,
+)
 from ._rollout import Rollout
 from ._stability import max_stable_dts
 from ._workspace import check_workspace
@@ -552,6 +560,7 @@ def plan_optimize(params: Params, cost, gains=("k_k", "k_c"), model: str = "redu
     steps = _check_settings(gains, model, mode, aggregate, steps, cvar_alpha)
     check_unbatched(params, "optimize_gains")
     scenarios = _check_scenarios(params, scenarios, gains)
+    warn_reduced_limits(with_fields(params, **{k: v for k, v in scenarios.items() if k in REDUCED_LEAVES_OUT}), model)
     g0 = start_gains(params, gains)
     bounds = _check_bounds(bounds, gains)
     board = _board.as_board(board)

@@ -224,6 +224,10 @@ def warn_when_false(ok, message: str) -> None:
     jax.debug.callback(warn, ok)
 
 
+# the fields whose effect the reduced model leaves out, or shows only in part
+REDUCED_LEAVES_OUT = ("arm_error", "payload", "k_e_error")
+
+
 def warn_reduced_limits(p: Params, model: str) -> None:
     """Warn when the reduced model is asked for what it leaves out: an arm model error (it has no
     arm), or an underestimated stiffness (it shows the slow manifold only, while the fast mode

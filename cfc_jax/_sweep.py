@@ -31,8 +31,8 @@ from ._compile import compiler_options
 from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
 from ._metrics import BOOL_METRICS, METRIC_UNITS, rollout_metrics
-from ._params import ARRAY_FIELDS, UNITS, Params, check_values, from_leaves, suggest
-from ._planning import MAX_STEPS, auto_dt, check_scale, plan_steps
+from ._params import ARRAY_FIELDS, UNITS, Params, check_values, from_leaves, suggest, with_fields
+from ._planning import MAX_STEPS, REDUCED_LEAVES_OUT, auto_dt, check_scale, plan_steps, warn_reduced_limits
 from ._stability import max_stable_dts
 from ._workspace import check_workspace
 
@@ -300,6 +300,7 @@ def plan_sweep(params: Params, grid: dict, model: str = "reduced", t_final: floa
     t_final = seconds("t_final", t_final)
     axes = _grid_axes(params, grid)
     fixed = _fixed(params, axes)
+    warn_reduced_limits(with_fields(params, **{k: v for k, v in axes.items() if k in REDUCED_LEAVES_OUT}), model)
     total = int(np.prod([len(v) for v in axes.values()]))
     dt, bound = _sweep_dt(params, axes, model, integrator, t_final, dt, check_stability,
                           sampled=_board.asks_for_board(model, board))

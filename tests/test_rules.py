@@ -165,6 +165,29 @@ def test_rule2_the_command_line_checks_values_in_the_precision_they_run_in():
         assert proc.returncode == rc and said in proc.stdout + proc.stderr, (argv, proc.stdout, proc.stderr)
 
 
+@pytest.mark.parametrize("expr, warned", [
+    ("plan_sweep(P, {'k_e_error': [-0.3, 0.0]}, t_final=0.05)", "underestimated stiffness"),
+    ("plan_sweep(P.replace(k_e_error=-0.1), {'k_c': [400.0]}, t_final=0.05)", "underestimated stiffness"),
+    ("plan_sweep(P, {'arm_error': [0.0, 0.1]}, t_final=0.05)", "has no arm"),
+    ("plan_sweep(P.replace(payload=0.5), {'k_c': [400.0]}, t_final=0.05)", "has no arm"),
+    ("plan_optimize(P, C, scenarios={'k_e_error': [-0.2, 0.1]}, t_final=0.05)", "underestimated stiffness"),
+    ("plan_optimize(P.replace(arm_error=0.1), C, t_final=0.05)", "has no arm"),
+    ("simulate(P.replace(payload=0.5), t_final=0.05)", "has no arm"),
+    ("pareto_front(P.replace(k_e_error=-0.1), [1e6], t_final=0.05, steps=0)", "underestimated stiffness"),
+])
+def test_rule3_what_the_reduced_model_leaves_out_is_said_by_every_entry_point(ns, expr, warned):
+    """The reduced model has no arm (arm_error, payload) and no fast mode (a stiffness
+    underestimate's instability): asked for them, in its parameters, a grid or the
+    scenarios, every entry point says so; the full model is asked without a word."""
+    with pytest.warns(cfc_jax.CfcWarning, match=warned):
+        eval(expr, ns)
+    full = expr.replace("t_final=0.05", "model='full', t_final=0.05")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cfc_jax.CfcWarning)
+        if not full.startswith(("simulate", "pareto")):
+            eval(full, ns)
+
+
 # ------------------------------------------------------------------ rule 7
 
 @pytest.mark.parametrize("expr,needle", cases.API_REFUSALS, ids=[e for e, _ in cases.API_REFUSALS])

@@ -267,7 +267,11 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     F_scale, xi_scale = settle_bands(p.F_end, p.k_e, jnp.maximum(jnp.abs(acc.F_lo), jnp.abs(acc.F_hi)),
                                      jnp.maximum(jnp.abs(acc.xi_lo), jnp.abs(acc.xi_hi)))
     contact_steady = (acc.n_win_contact == 0) | (acc.n_win_contact == acc.n_win)
-    is_settled = (~bad & contact_steady & (acc.F_hi - acc.F_lo <= F_scale) & (acc.xi_hi - acc.xi_lo <= xi_scale))
+    tau = slow_time_constant(p, acc.n_win_contact > 0)
+    window = SETTLED_WINDOW * ts[-1]
+    dF, dxi = acc.F_hi - acc.F_lo, acc.xi_hi - acc.xi_lo
+    is_settled = (~bad & contact_steady & (dF + drift_left(dF, window, tau) <= F_scale)
+                  & (dxi + drift_left(dxi, window, tau) <= xi_scale))
 
     return dict(
         xi_ss=ok(xi_end),
@@ -292,14 +296,34 @@ def settle_bands(F_end, k_e, F_abs, xi_abs, rtol=SETTLED_RTOL):
             rtol * jnp.maximum(jnp.maximum(xi_abs, F_end / k_e), 1e-15))
 
 
+def slow_time_constant(p: Params, in_contact):
+    """[s] The normal loop's time constant (eqs 53, 61: ``c / a`` of ``c xi' + a xi = b``) in
+    contact or off it; infinite off contact without a virtual spring (``k_k = 0``: xi drifts)."""
+    k_e = p.k_e
+    a = jnp.where(in_contact, p.k_FP * k_e + p.k_k, p.k_k)
+    c = jnp.where(in_contact, p.k_FV * k_e + p.k_c, p.k_c)
+    return jnp.where(a > 0, c / jnp.where(a > 0, a, 1.0), jnp.inf)
+
+
+def drift_left(spread, window, tau):
+    """What an exponential approach with time constant ``tau`` [s] has still to go after a
+    ``window`` [s] over which it moved by ``spread``: ``spread / (exp(window / tau) - 1)``.
+    A band test alone calls a slow approach (``tau`` = 40 s, a 1 s window: 2.5 % of what is
+    left moves in the window) at rest; this is what is left."""
+    moved = jnp.expm1(window / tau)
+    return jnp.where(spread == 0, 0.0, spread / jnp.where(moved > 0, moved, 1.0) + jnp.where(moved > 0, 0.0, jnp.inf))
+
+
 
 
 def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rtol: float = SETTLED_RTOL) -> dict:
     """Whether an (unbatched) run is at rest at its end: over the last ``window`` of it
     the normal force and ``xi`` each stay within ``rtol`` of their scale
-    (``max(|F_end|, |F_en|)`` [N]; ``max(|xi|, |F_end| / k_e)`` [m]) and contact neither
-    starts nor ends. A diverged run is not settled. A bounded run that oscillates (the
-    tool bouncing on the surface, a slow approach) is not either.
+    (``max(|F_end|, |F_en|)`` [N]; ``max(|xi|, |F_end| / k_e)`` [m]), together with what an
+    exponential approach at the normal loop's time constant (``slow_time_constant``) has still
+    to go after moving that much in the window, and contact neither starts nor ends. A
+    diverged run is not settled. A bounded run that oscillates (the tool bouncing on the
+    surface) or approaches slowly is not either.
 
     Returns ``{"settled", "reason", "t_window", "F_en_range", "xi_range"}`` (plain Python).
     """
@@ -335,5 +359,12 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
         reasons.append(f"F_en varies by {dF:.3g} N (band {sF:.3g} N)")
     if dxi > sxi:
         reasons.append(f"xi varies by {dxi:.3g} m (band {sxi:.3g} m)")
+    if not reasons:  # within the bands: and what the loop's slowest approach has still to go
+        tau = float(slow_time_constant(params, bool(c.any())))
+        W = float(t[m][-1] - t[m][0])
+        left_F, left_xi = (float(drift_left(d, W, tau)) for d in (dF, dxi))
+        if dF + left_F > sF or dxi + left_xi > sxi:
+            reasons.append(f"still approaching (time constant {tau:.3g} s, the window {W:.3g} s): "
+                           f"about {left_F:.3g} N and {left_xi:.3g} m to go (bands {sF:.3g} N, {sxi:.3g} m)")
     return {"settled": not reasons, "reason": "; ".join(reasons) or None, "t_window": [float(t[m][0]), float(t[-1])],
             "F_en_range": dF, "xi_range": dxi}

@@ -67,6 +67,25 @@ def test_settled_needs_samples_in_its_window():
     assert cfc_jax.settled(cfc_jax.simulate(p, t_final=0.5), p)["settled"] is False  # still moving
 
 
+def test_a_slow_approach_is_not_settled_and_what_is_left_is_said():
+    """k_FV = 4000: the contact loop's time constant is (k_FV k_e + k_c) / (k_FP k_e + k_k) =
+    160 s. In the last second of a 10 s run F_en moves by 0.06 N, inside the 0.1 N band, while
+    9.3 N of the 10 N are still to go: not settled, in settled() and in the sweep; what it says
+    is left matches the closed form's steady state. A fast loop (k_FV = 0.01) is settled."""
+    p = cfc_jax.paper_params(profile="uniform", h=0.0)
+    slow = p.replace(k_FV=4000.0)
+    tau = float(cfc_jax.steady_state(slow).tau)
+    assert tau == pytest.approx(160.02, rel=1e-9)
+    r = cfc_jax.simulate(slow, t_final=10.0)
+    s = cfc_jax.settled(r, slow)
+    assert s["F_en_range"] < 0.1 and s["settled"] is False and "still approaching" in s["reason"]
+    left = float(s["reason"].split("about ")[1].split(" N")[0])
+    assert left == pytest.approx(float(cfc_jax.steady_state(slow).F_en - r.F_en[-1]) * -1, rel=0.01)
+    res = cfc_jax.sweep(p, {"k_FV": [4000.0, 0.01]}, t_final=10.0, progress=False)
+    assert res.settled.tolist() == [False, True]
+    assert cfc_jax.settled(cfc_jax.simulate(p, t_final=10.0), p)["settled"] is True
+
+
 @pytest.mark.parametrize("compiler", ["tests", "users", "one step per iteration"])
 def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
     # "users": the sweep's programs compiled as in a user's process (vectorized, FMAs), not

@@ -198,10 +198,11 @@ class Params:
                     raise InputError(f"Params.{name} = {arr.max() if arr.ndim else arr:g} overflows {value.dtype} (the "
                                      "precision JAX computes in: jax_enable_x64 for float64).")
                 # a nonzero value below the smallest normal number is 0 to XLA's CPU arithmetic
-                # (it flushes subnormals): k_c = 1e-40 in float32 would run as k_c = 0
+                # (it flushes subnormals): k_c = 1e-40 in float32 would run as k_c = 0, which
+                # it must not be (elsewhere 0 is within the value itself of what was asked)
                 tiny = float(jnp.finfo(value.dtype).tiny)
                 lost = (arr != 0) & (np.abs(arr) < tiny)
-                if np.any(lost):
+                if _FIELDS[name][1] == "pos" and np.any(lost):
                     raise InputError(f"Params.{name} = {arr[lost].flat[0] if arr.ndim else arr:g} is below the smallest "
                                      f"normal {value.dtype} ({tiny:g}) and computes as 0"
                                      + (" (jax_enable_x64 computes in float64)" if value.dtype == jnp.float32 else "")

@@ -21,6 +21,7 @@ from ._checks import InputError, check_choice, is_concrete, mem_available, secon
 from ._io import CfcWarning
 from ._params import ARRAY_FIELDS, Params, check_one_set, check_params
 from ._stability import max_stable_dt
+from ._trajectory import desired_tangential
 
 DEFAULT_DT = {"reduced": 1e-3, "full": 1e-4}
 # What reverse mode stores of a rollout (``simulate``'s ``checkpoint``): one state per saved
@@ -65,12 +66,48 @@ def _nice_floor(x: float) -> float:
 MIN_AUTO_DT = 1e-12
 
 
-def auto_dt(model: str, bound: float) -> float:
-    """The model's default step, or a round step at half the stability bound if smaller."""
+def auto_dt(model: str, bound: float, edge: float = math.inf) -> float:
+    """The model's default step, or a round step at half the stability bound if smaller, or
+    one that resolves the defect's edge (``edge_step``) if smaller still."""
     if not bound >= 2 * MIN_AUTO_DT:
         raise InputError(f"the linear stability bound of these gains is dt_max={bound:.3g} s: no step of at least "
                          f"{MIN_AUTO_DT:g} s integrates them (cfc_jax.modes names the fastest mode).")
-    return min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
+    dt = min(DEFAULT_DT[model], _nice_floor(0.5 * bound))
+    return min(dt, _nice_floor(edge)) if MIN_AUTO_DT <= edge < math.inf else dt
+
+
+def edge_step(ps, t_final: float) -> tuple[float, str]:
+    """The largest step [s] that resolves the finest feature of the surface the path crosses by
+    ``t_final``, over the concrete, unbatched ``Params`` ``ps``: the time the tool takes to cross
+    an edge's width ``w_edge`` at ``v_max`` (a tenth of the wavelength ``L_defect`` for ``"sine"``);
+    ``inf`` where no edge is crossed. With a larger step an edge is crossed within a step or
+    two, and the transient it starts is not resolved: for a 1 um edge at 0.03 m/s (33 us) the
+    peak rate ``xi_dot_max`` came out 2.4x its converged value at dt = 1 ms, 1.6x at 0.3 ms,
+    11 % high at 0.1 ms and 2 % at 30 us. Returns the step and what set it (for messages)."""
+    best, why = math.inf, ""
+    for p in ps:
+        if p.profile == "uniform":
+            continue
+        w, L, v, x_d = (float(getattr(p, k)) for k in ("w_edge", "L_defect", "v_max", "x_defect"))
+        with jax.ensure_compile_time_eval():
+            x_end = float(desired_tangential(p, t_final)[0])
+        lo, hi = min(float(p.c0), x_end), max(float(p.c0), x_end)
+        edges = (x_d,) if p.profile in ("step", "sine") else (x_d, x_d + L)
+        if not any(lo - 5 * w <= e <= hi + 5 * w for e in edges) or not v > 0:
+            continue
+        size, what = (L / 10, f"a tenth of the wavelength L_defect = {L:g} m") if p.profile == "sine" and L / 10 < w \
+            else (w, f"the edge's width w_edge = {w:g} m")
+        if size / v < best:
+            best, why = size / v, f"{what} at v_max = {v:g} m/s"
+    return best, why
+
+
+def warn_unresolved_edge(dt: float, edge: float, why: str, stacklevel: int = 3) -> None:
+    """Warn when a step ``dt`` [s] is longer than ``edge_step``'s."""
+    if dt > edge * (1 + 1e-9):
+        warnings.warn(f"dt = {dt:g} s is longer than the tool takes to cross {why} ({edge:.3g} s): the transient at "
+                      f"the edge (xi_dot_max, the peak force) is not resolved; give dt <= {edge:.2g} s or dt='auto'.",
+                      CfcWarning, stacklevel=stacklevel)
 
 
 def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool, sampled: bool = False) -> float:
@@ -82,6 +119,7 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
     concrete parameters and ``check``, a step beyond the bound is refused.
     """
     concrete = all_concrete(p)
+    t_final = seconds("t_final", t_final)
     if isinstance(dt, str):
         if dt != "auto":
             raise InputError(f"dt must be a number of seconds, None or 'auto', got {dt!r}.")
@@ -91,10 +129,13 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
                 "(inside jit, vmap or grad). Give dt as a number (cfc_jax.max_stable_dt(params, model) gives the "
                 "bound), so that every run of the batch uses the same step."
             )
-        return auto_dt(model, max_stable_dt(p, model, integrator, t_final, sampled)[0])
+        edge = edge_step([p], t_final)[0] if p.profile != "uniform" else math.inf
+        return auto_dt(model, max_stable_dt(p, model, integrator, t_final, sampled)[0], edge)
     if isinstance(dt, jax.core.Tracer):
         raise InputError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
     dt = seconds("dt", DEFAULT_DT[model] if dt is None else dt, ", None or 'auto'")
+    if concrete and p.profile != "uniform" and all(np.ndim(getattr(p, k)) == 0 for k in ARRAY_FIELDS):
+        warn_unresolved_edge(dt, *edge_step([p], t_final), stacklevel=4)
     if concrete and check:
         bound, (lam, label) = max_stable_dt(p, model, integrator, t_final, sampled)
         if dt > bound:

@@ -32,7 +32,16 @@ from ._integrators import INTEGRATORS
 from ._io import Progress, code_version
 from ._metrics import BOOL_METRICS, METRIC_UNITS, rollout_metrics
 from ._params import ARRAY_FIELDS, UNITS, Params, check_values, from_leaves, suggest, with_fields
-from ._planning import MAX_STEPS, REDUCED_LEAVES_OUT, auto_dt, check_scale, plan_steps, warn_reduced_limits
+from ._planning import (
+    MAX_STEPS,
+    REDUCED_LEAVES_OUT,
+    auto_dt,
+    check_scale,
+    edge_step,
+    plan_steps,
+    warn_reduced_limits,
+    warn_unresolved_edge,
+)
 from ._stability import max_stable_dts
 from ._workspace import check_workspace
 
@@ -157,8 +166,10 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64, s
     bounds = max_stable_dts(ps, model, integrator, t_final, sampled)  # one bisection for all
     at = int(np.argmin(bounds))
     bound, worst = float(bounds[at]), {n: float(axes[n][i]) for n, i in zip(names, picks[at])}
+    edge, why = edge_step(ps, t_final)
     if dt is None:
-        return auto_dt(model, bound), bound
+        return auto_dt(model, bound, edge), bound
+    warn_unresolved_edge(dt, edge, why, stacklevel=4)
     if check and dt > bound:
         at = ", ".join(f"{k}={v:.4g}" for k, v in worst.items())
         raise InputError(f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s at {at}; "

@@ -387,7 +387,7 @@ API_REFUSALS = [
     ("contact(P, float('nan'))", "d must be finite"),
     ("contact(P, -float('inf'))", "d must be finite"),
     ("P.replace(k_c=1e-320)", "k_c = 9.99989e-321 is below the smallest normal"),
-    ("P.replace(eps_contact=np.array([0.0, 1e-310]))", "eps_contact"),
+    ("P.replace(k_e=np.array([1.0, 1e-310]))", "k_e"),
     ("closed_form(P.replace(k_k=np.ones(3)), np.linspace(0.0, 1.0, 5))", "params.k_k (3,), t (5,)"),
     ("steady_state(P.replace(k_c=np.ones(3) * 500), h=np.zeros(2))", "params.k_c (3,), h (2,)"),
     ("peak_rate(P.replace(k_c=np.ones(3) * 500), xi_init=np.zeros(2))", "do not broadcast"),

@@ -158,9 +158,9 @@ def test_rule2_the_command_line_checks_values_in_the_precision_they_run_in():
     that only float64 holds is taken by a float64 command and refused by a --float32 one."""
     from helpers import run_cli
 
-    for argv, rc, said in ((["--set", "k_k=1e39", "--set", "h=-1e-40"], 0, "k_k = 1e+39"),
+    for argv, rc, said in ((["--set", "k_k=1e39", "--set", "k_c=1e-40"], 0, "k_k = 1e+39"),
                            (["--float32", "--set", "k_k=1e39"], 2, "overflows float32"),
-                           (["--float32", "--set", "h=-1e-40"], 2, "below the smallest normal float32")):
+                           (["--float32", "--set", "k_c=1e-40"], 2, "below the smallest normal float32")):
         proc = run_cli("simulate", "--print-config", *argv)
         assert proc.returncode == rc and said in proc.stdout + proc.stderr, (argv, proc.stdout, proc.stderr)
 
@@ -490,8 +490,10 @@ def test_rule5_the_closed_forms_are_finite_for_gains_far_from_their_range(gains)
         assert float(s.F_en) == pytest.approx(float(p.F_end), rel=1e-12)
 
 
-@pytest.mark.parametrize("field, value", [("k_c", 1e-40), ("eps_contact", [0.0, 1e-39]), ("h", -1e-45)])
-def test_rule5_a_nonzero_field_that_float32_computes_as_zero_is_refused_naming_it(field, value):
+@pytest.mark.parametrize("field, value", [("k_c", 1e-40), ("k_e", [1.0, 1e-39]), ("w_f", 1e-45)])
+def test_rule5_a_field_that_must_be_positive_and_that_float32_computes_as_zero_is_refused_naming_it(field, value):
+    """(A field that may be 0, such as h or k_FV, computes as 0 when below the smallest normal
+    number: within the value itself of what was asked.)"""
     from helpers import enable_x64
 
     with enable_x64(False):

@@ -102,12 +102,59 @@ def edge_step(ps, t_final: float) -> tuple[float, str]:
     return best, why
 
 
+def contact_step(ps, model: str) -> tuple[float, str]:
+    """The largest step [s] of the reduced model at which making contact overshoots by at most
+    the desired force (by this bound; measured, about 40 % of it). At the surface
+    (``xi_b = h - xi_0``) the loop's rate jumps from its off-contact value
+    ``(k_FP F_end - k_k xi_b) / k_c`` (eq 54) to its in-contact one (eq 61, with
+    ``k_FP k_e + k_k`` and ``k_FV k_e + k_c``); a step that makes contact (the run's first one
+    does: the tool starts touching the surface) integrates part of it at the first rate and
+    presses the surface by up to ``dv dt`` more than the loop does, a force of up to
+    ``k_e dv dt`` that then decays at the contact loop's rate. With ``k_e = 1e7`` at 1 ms the
+    first force was -94 N for F_end = -10 N (this estimate: 200 N; at 0.1 ms: none). The full
+    model approaches with its mass (its rate is continuous) and smooth contact
+    (``eps_contact > 0``) has no switch: ``inf`` for them."""
+    if model != "reduced":
+        return math.inf, ""
+    best, why = math.inf, ""
+    for p in ps:
+        k_e, F_end, k_FP, k_FV, k_k, k_c, e = (float(getattr(p, k)) for k in (
+            "k_e", "F_end", "k_FP", "k_FV", "k_k", "k_c", "k_e_error"))
+        if float(p.eps_contact) > 0 or F_end == 0:
+            continue
+        xi0 = F_end / (k_e * (1.0 + e))  # xi_0 = F_end / k_e_hat
+        # the start, and the bottom of a defect below it where the tool comes to rest in contact
+        # (contact_margin <= 0; elsewhere the first-order loop does not reach the bottom)
+        hs = {0.0}
+        if float(p.h) < 0 and xi0 * (k_FP * k_e + k_k) - k_k * float(p.h) + k_FP * F_end * e / (1.0 + e) <= 0:
+            hs.add(float(p.h))
+        for h in hs:
+            xi_b = h - xi0
+            v_off = (k_FP * F_end - k_k * xi_b) / k_c
+            v_on = (k_FP * k_e * h + k_FP * F_end * e / (1.0 + e) - (k_FP * k_e + k_k) * xi_b) / (k_FV * k_e + k_c)
+            jump = v_on - v_off  # (> 0: the surface slows a tool that was moving into it)
+            if v_off >= 0 or jump <= 0:
+                continue
+            step = abs(F_end) / (k_e * jump)
+            if step < best:
+                best, why = step, (f"making contact at {-v_off:.3g} m/s, where the loop in contact moves at "
+                                   f"{-v_on:.3g} m/s, presses k_e = {k_e:g} N/m by up to k_e dv dt")
+    return best, why
+
+
 def warn_unresolved_edge(dt: float, edge: float, why: str, stacklevel: int = 3) -> None:
     """Warn when a step ``dt`` [s] is longer than ``edge_step``'s."""
     if dt > edge * (1 + 1e-9):
         warnings.warn(f"dt = {dt:g} s is longer than the tool takes to cross {why} ({edge:.3g} s): the transient at "
                       f"the edge (xi_dot_max, the peak force) is not resolved; give dt <= {edge:.2g} s or dt='auto'.",
                       CfcWarning, stacklevel=stacklevel)
+
+
+def warn_contact_overshoot(dt: float, limit: float, why: str, stacklevel: int = 3) -> None:
+    """Warn when a step ``dt`` [s] is longer than ``contact_step``'s."""
+    if dt > limit * (1 + 1e-9):
+        warnings.warn(f"dt = {dt:g} s: {why}, more than the desired force (the force just after contact is an "
+                      f"artefact of the step); give dt <= {limit:.2g} s or dt='auto'.", CfcWarning, stacklevel=stacklevel)
 
 
 def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check: bool, sampled: bool = False) -> float:
@@ -129,13 +176,12 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
                 "(inside jit, vmap or grad). Give dt as a number (cfc_jax.max_stable_dt(params, model) gives the "
                 "bound), so that every run of the batch uses the same step."
             )
-        edge = edge_step([p], t_final)[0] if p.profile != "uniform" else math.inf
+        one = all(np.ndim(getattr(p, k)) == 0 for k in ARRAY_FIELDS)
+        edge = min(edge_step([p], t_final)[0], contact_step([p], model)[0]) if one else math.inf
         return auto_dt(model, max_stable_dt(p, model, integrator, t_final, sampled)[0], edge)
     if isinstance(dt, jax.core.Tracer):
         raise InputError("dt must be a concrete number of seconds (it sets the number of steps), not a traced value.")
     dt = seconds("dt", DEFAULT_DT[model] if dt is None else dt, ", None or 'auto'")
-    if concrete and p.profile != "uniform" and all(np.ndim(getattr(p, k)) == 0 for k in ARRAY_FIELDS):
-        warn_unresolved_edge(dt, *edge_step([p], t_final), stacklevel=4)
     if concrete and check:
         bound, (lam, label) = max_stable_dt(p, model, integrator, t_final, sampled)
         if dt > bound:
@@ -144,6 +190,9 @@ def resolve_dt(p: Params, model: str, integrator: str, t_final: float, dt, check
                 f"(fastest mode {lam.real:.4g}{lam.imag:+.4g}j 1/s: {label})."
                 + (f" Use dt <= {bound:.3g}, or dt='auto'." if bound >= 2 * MIN_AUTO_DT else " No step integrates it.")
             )
+    if concrete and check and all(np.ndim(getattr(p, k)) == 0 for k in ARRAY_FIELDS):
+        warn_unresolved_edge(dt, *edge_step([p], t_final), stacklevel=4)
+        warn_contact_overshoot(dt, *contact_step([p], model), stacklevel=4)
     return dt
 
 

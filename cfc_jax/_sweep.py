@@ -37,8 +37,10 @@ from ._planning import (
     REDUCED_LEAVES_OUT,
     auto_dt,
     check_scale,
+    contact_step,
     edge_step,
     plan_steps,
+    warn_contact_overshoot,
     warn_reduced_limits,
     warn_unresolved_edge,
 )
@@ -167,14 +169,17 @@ def _sweep_dt(params, axes, model, integrator, t_final, dt, check, n_check=64, s
     at = int(np.argmin(bounds))
     bound, worst = float(bounds[at]), {n: float(axes[n][i]) for n, i in zip(names, picks[at])}
     edge, why = edge_step(ps, t_final)
+    onset, onset_why = contact_step(ps, model)
     if dt is None:
-        return auto_dt(model, bound, edge), bound
-    warn_unresolved_edge(dt, edge, why, stacklevel=4)
+        return auto_dt(model, bound, min(edge, onset)), bound
     if check and dt > bound:
         at = ", ".join(f"{k}={v:.4g}" for k, v in worst.items())
         raise InputError(f"dt={dt:g} s exceeds the {integrator} stability bound dt_max={bound:.4g} s at {at}; "
                          f"use dt <= {bound:.3g}, dt=None to pick one, or check_stability=False to flag "
                          "the unstable combinations as diverged instead.")
+    if check:  # (check_stability=False: the user knows the step is coarse for some combinations)
+        warn_unresolved_edge(dt, edge, why, stacklevel=4)
+        warn_contact_overshoot(dt, onset, onset_why, stacklevel=4)
     return dt, bound
 
 

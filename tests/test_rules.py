@@ -475,6 +475,38 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
         with pytest.raises(InputError, match="t overflows float32"):
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
+@pytest.mark.parametrize("fields", [dict(k_e=1e7), dict(k_k=0.0, k_c=0.1)])
+def test_rule5_a_step_that_overshoots_at_contact_warns_and_the_automatic_step_does_not(fields):
+    """The reduced loop's rate jumps where the tool meets the surface; a step across the jump
+    presses the surface too far: at 1 ms the first force of a 10 N press on k_e = 1e7 was -94 N,
+    and with k_c = 0.1 (approaching at 100 m/s) -47 N. That step warns; dt='auto' steps short
+    enough that the force never passes the closed form's -10 N by more than round-off."""
+    p = cfc_jax.paper_params(profile="uniform", h=0.0, **fields)
+    with pytest.warns(cfc_jax.CfcWarning, match="making contact at"):
+        r = cfc_jax.simulate(p, t_final=0.1, dt=1e-3, save_every=1)
+    assert float(np.min(r.F_en)) < 3 * float(p.F_end)  # the overshoot the warning is about
+    r = cfc_jax.simulate(p, t_final=0.1, dt="auto", save_every=1)
+    assert float(np.min(r.F_en)) >= float(p.F_end) * (1 + 1e-6)
+    with pytest.warns(cfc_jax.CfcWarning, match="making contact at"):
+        cfc_jax.plan_sweep(p, {"k_FP": [1.0, 2.0]}, t_final=0.1, dt=1e-3)
+    assert cfc_jax.plan_sweep(p, {"k_FP": [1.0, 2.0]}, t_final=0.1).dt < 1e-3
+
+
+@pytest.mark.parametrize("w_edge, warns", [(1e-6, True), (1e-3, False)])
+def test_rule5_a_step_longer_than_the_edge_takes_to_cross_warns_and_the_automatic_step_resolves_it(w_edge, warns):
+    """A 1 um edge at 0.03 m/s is crossed in 33 us: at 1 ms xi_dot_max came out 2.4x its
+    converged value. That step warns (where the run crosses the edge), dt='auto' resolves the
+    edge; the default 1 mm edge (33 ms) changes nothing."""
+    p = cfc_jax.paper_params(w_edge=w_edge)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        plan = cfc_jax.plan_sweep(p, {"k_c": [500.0]}, t_final=6.0, dt=1e-3)
+        cfc_jax.plan_sweep(p, {"k_c": [500.0]}, t_final=2.0, dt=1e-3)  # ends before the edge
+    assert [("w_edge" in str(w.message)) for w in seen] == ([True] if warns else [])
+    auto = cfc_jax.plan_sweep(p, {"k_c": [500.0]}, t_final=6.0).dt
+    assert auto <= w_edge / float(p.v_max) and (auto == 1e-3) == (not warns) and plan.dt == 1e-3
+
+
 @pytest.mark.parametrize("gains", [dict(k_FP=1e200), dict(k_FV=1e200), dict(k_FP=1e290, k_FV=1e290),
                                    dict(k_FP=1e-300), dict(k_FV=1e-300)])
 def test_rule5_the_closed_forms_are_finite_for_gains_far_from_their_range(gains):

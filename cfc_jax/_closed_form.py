@@ -42,7 +42,7 @@ from ._arm import TWO_LINK as arm
 from ._checks import InputError, check_choice, is_concrete, reals, seconds, whole_number
 from ._environment import surface_and_slope
 from ._params import Params, broadcasting, takes_params, xi_0
-from ._stability import loop_stable
+from ._stability import loop_stable, rest_stable
 from ._trajectory import desired_tangential, still_from
 from ._workspace import check_point, path_in_workspace
 
@@ -128,14 +128,21 @@ def rest_bias(p: Params, c_tau_d, c_n, iterations: int = 4):
     arm mismatch.
     """
     iterations = whole_number("iterations", iterations, minimum=0)
+    if iterations > MAX_REST_ITERATIONS:
+        raise InputError(f"iterations must be at most {MAX_REST_ITERATIONS} (the fixed point converges in about 4), "
+                         f"got {iterations}.")
     check_point(p, c_tau_d, c_n, "rest_bias")
-    return _rest_bias(p, c_tau_d, c_n, iterations)
+    return _rest_bias(p, c_tau_d, c_n, iterations)[0]
+
+
+MAX_REST_ITERATIONS = 1000
 
 
 @functools.partial(jax.jit, static_argnames="iterations")
 def _rest_bias(p: Params, c_tau_d, c_n, iterations: int):
-    c_tau = c_tau_d
-    for _ in range(iterations + 1):
+    """``(F_bias, c_tau)``: ``rest_bias`` and the tangential position [m] the tool rests at."""
+
+    def residual(c_tau):
         q1, q2 = arm.inverse_kinematics(p, c_tau, c_n)
         tr = arm.kinematics(q1, q2)
         gh1, gh2 = arm.gravity(arm.controller_model(p), tr)
@@ -145,8 +152,14 @@ def _rest_bias(p: Params, c_tau_d, c_n, iterations: int):
         inv_det = 1.0 / arm.jacobian_det(p, tr)
         g_tau, g_n = (j22 * d1 - j21 * d2) * inv_det, (-j12 * d1 + j11 * d2) * inv_det
         a11, a12, _ = arm.cartesian_inertia(arm.controller_model(p), tr)
-        c_tau = c_tau_d + g_tau / (a11 * p.k_P)
-    return g_n - a12 / a11 * g_tau
+        return c_tau_d + g_tau / (a11 * p.k_P), g_n - a12 / a11 * g_tau
+
+    # (a loop, not unrolled: its program does not grow with the iterations)
+    c_tau = c_tau_d + 0.0 * c_n
+    if iterations:  # (the first pass gives the carry the parameters' batch shape)
+        c_tau = jax.lax.fori_loop(1, iterations, lambda _, c: residual(c)[0], residual(c_tau)[0])
+    c_tau, F_bias = residual(c_tau)
+    return F_bias, c_tau
 
 
 @takes_params
@@ -393,7 +406,9 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
     tool at the end (a waviness or a ramp passed over at speed) or where the loop has no
     finite steady state (``k_k = 0`` off contact), and where the loop is linearly unstable
     somewhere along the run (``stable``, ``loop_stable``: in the full model a stiffness
-    underestimate against a wide force filter): there the run has no steady state. ``exact``
+    underestimate against a wide force filter) or, with an arm model error, where the whole
+    full loop is unstable at rest at the start or the end (``rest_stable``: its tangential loop
+    against the inertia and gravity errors): there the run has no steady state. ``exact``
     is false with smooth contact (``eps_contact > 0``), whose force law the closed forms do not
     take. Where either is false (``holds``) the twin is no comparison. A noise-free board leaves the fixed point where it
     is (every held and filtered signal is constant there); noise does not, and the twin is
@@ -406,13 +421,18 @@ def twin(p: Params, model: str = "reduced", t_final: float = 10.0) -> Twin:
             # where the path is still, also under a caller's jit (where t_final is traced once
             # it is an array): its four softplus terms do not cancel at a huge t_final
             t_final = min(t_final, float(still_from(p)))
-    return _twin(p, jnp.asarray(t_final, jnp.result_type(float)), model=model)
+    # the whole loop's linearization at rest only where an arm model error can unsettle it
+    # (without one the tangential loop is the exact PD loop of eq 30, stable for k_P, k_V > 0);
+    # it costs 2.6 s of compile time (full model, jax 0.10.2)
+    mismatched = model == "full" and not all(is_concrete(v) and not np.any(np.asarray(v))
+                                             for v in (p.arm_error, p.payload))
+    return _twin(p, jnp.asarray(t_final, jnp.result_type(float)), model=model, mismatched=mismatched)
 
 
 # one compiled program per model and shapes (eagerly, its few hundred operations were each
 # compiled and dispatched on their own: 2-5 s at the first call with new shapes)
-@functools.partial(jax.jit, static_argnames=("model",))
-def _twin(p: Params, t_final, model: str) -> Twin:
+@functools.partial(jax.jit, static_argnames=("model", "mismatched"))
+def _twin(p: Params, t_final, model: str, mismatched: bool = False) -> Twin:
     x_end, v_end, _ = desired_tangential(p, t_final)
     h_end, slope = surface_and_slope(p, x_end)
     ss = steady_state(p, h_end)
@@ -433,5 +453,14 @@ def _twin(p: Params, t_final, model: str) -> Twin:
     stable = loop_stable(p, model, t_final, ss.in_contact)
     if model == "full":  # (an arm that cannot follow the path has no rest to come to)
         stable = stable & path_in_workspace(p, t_final)
+    if mismatched:
+        # the whole loop (tangential loop, arm errors) where the tool rests: at the end, and
+        # at the start, where it rests until the path starts
+        x0 = desired_tangential(p, jnp.zeros_like(t_final))[0]
+        for x in (x_end, x0):
+            h_x = surface_and_slope(p, x)[0]
+            F_bias_x, c_tau = _rest_bias(p, x, steady_state(p, h_x).c_n, 4)
+            s = steady_state(p, h_x, F_bias_x)
+            stable = stable & rest_stable(p, t_final, c_tau, s.c_n, s.F_en)
     at_rest = (lag <= AT_REST_RTOL * jnp.maximum(jnp.abs(h_end), jnp.abs(xi_0(p)))) & jnp.isfinite(ss.xi) & stable
     return Twin(ss, h_end, F_bias, stable, at_rest, p.eps_contact == 0)

@@ -43,7 +43,7 @@ import numpy as np
 
 from ._arm import TWO_LINK as arm
 from ._checks import InputError, check_choice, flag, seconds
-from ._closed_loop import MODELS
+from ._closed_loop import MODELS, FullState, full
 from ._integrators import INTEGRATORS, amplification
 from ._params import Params, check_one_set
 from ._trajectory import desired_tangential
@@ -251,3 +251,30 @@ def max_stable_dts(ps, model: str, integrator: str = "rk4", t_final: float = 10.
         check_one_set(p, f"max_stable_dts (item {i})", "give one Params per set", concrete=True)
     ms = [modes(p, model, t_final, sampled) for p in ps]
     return _limits(ms, integrator)[0] if ms else np.zeros(0)
+
+
+def rest_stable(p: Params, t, c_tau, c_n, F_en):
+    """Whether the full closed loop (``_closed_loop.full``: arm, controller, force filter,
+    contact) is linearly stable at rest with the tool at ``(c_tau, c_n)`` [m] pressing
+    ``F_en`` [N]: every eigenvalue of its 6 x 6 Jacobian in the joint state (``jax.jacfwd``)
+    has a negative real part. It holds what ``loop_stable``'s normal loop leaves out: the
+    tangential loop, and an arm model error (``arm_error``, ``payload``), whose inertia and
+    gravity errors can make it unstable (``k_P = 10`` with ``arm_error = 0.2``: a pair at
+    ``+0.97 +- 3.3j`` 1/s, the run diverges at 0.87 s). ``t`` [s] enters only through the
+    desired signals, which shift the rate, not its Jacobian. Traceable; parameters and
+    points broadcast (a batch is vmapped); an unreachable point is not stable."""
+    shape = np.broadcast_shapes(*(np.shape(v) for v in jax.tree_util.tree_leaves(p)),
+                                *(np.shape(v) for v in (t, c_tau, c_n, F_en)))
+    if shape != ():
+        flat = [jnp.broadcast_to(v, shape).reshape(-1) for v in (t, c_tau, c_n, F_en)]
+        ps = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, shape).reshape(-1), p)
+        return jax.vmap(rest_stable)(ps, *flat).reshape(shape)
+    q1, q2 = arm.inverse_kinematics(p, c_tau, c_n)
+    zero = jnp.zeros_like(q1)
+    x0 = jnp.stack([q1, q2, zero, zero, F_en + zero, zero])
+
+    def rate(v):
+        return jnp.stack(full(p, t, FullState(*v))[0])
+
+    eig = jnp.linalg.eigvals(jax.jacfwd(rate)(x0))
+    return jnp.all(eig.real < 0)

@@ -399,6 +399,7 @@ API_REFUSALS = [
     ("rest_bias(P, np.array([0.2, 0.0]), 0.0)", "folded"),
     ("rest_bias(P, 0.44, 0.0)", "stretched"),
     ("initial_state(P.replace(c0=5.0), 'full')", "initial_state: the tool at (c_tau, c_n) = (5, 0) m"),
+    ("rest_bias(P, 0.2, 0.0, iterations=10**9)", "iterations must be at most 1000"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

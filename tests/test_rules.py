@@ -284,9 +284,11 @@ def test_rule3_the_full_models_twins_hold_every_mismatch_that_was_simulated():
     included), in the sweep's twins and in ``cfc_jax.twin``. Without the residual force the
     twin of a 0.5 kg payload would be off by 0.2 N (measured here: 0.196 N). A stiffness
     underestimate by half is unstable against the default force filter where the arm starts
-    (cfc_jax.modes): those runs diverge, and their twins say they cannot end at rest."""
+    (cfc_jax.modes): those runs diverge, and their twins say they cannot end at rest.
+    (An arm error of 0.1 or more makes the tangential loop unstable at rest: see
+    test_rule3_a_twin_holds_only_where_the_whole_loop_is_stable_at_rest.)"""
     p = cfc_jax.paper_params()
-    grid = {"payload": [0.0, 0.5], "arm_error": [0.0, 0.1], "k_e_error": [-0.5, 0.0, 0.2]}
+    grid = {"payload": [0.0, 0.5], "arm_error": [0.0, 0.05], "k_e_error": [-0.5, 0.0, 0.2]}
     res = cfc_jax.sweep(p, grid, model="full", t_final=2.0, n_save=20, progress=False)
     unstable = np.zeros(res.shape, bool)
     unstable[..., 0] = True
@@ -304,6 +306,22 @@ def test_rule3_the_full_models_twins_hold_every_mismatch_that_was_simulated():
         assert bool(tw.stable) == (not unstable[idx])
     moved = res.closed_form["F_err_ss"][1, 0, 1] - float(cfc_jax.steady_state(p.replace(payload=0.5)).F_err)
     assert abs(moved) > 0.1
+
+
+@pytest.mark.parametrize("fields, diverges", [(dict(k_P=10.0, arm_error=0.2), True), (dict(k_P=10.0), False),
+                                             (dict(arm_error=0.05), False), (dict(payload=0.5), False)])
+def test_rule3_a_twin_holds_only_where_the_whole_loop_is_stable_at_rest(fields, diverges):
+    """The normal loop's analysis (loop_stable) leaves out the tangential loop and the arm's
+    model errors: with k_P = 10 and arm_error = 0.2 the full loop has a pair of eigenvalues at
+    +0.97 +- 3.3j 1/s where the tool rests and the run diverges at 0.87 s, while each change
+    alone leaves it stable. The twin says so (rest_stable: the eigenvalues of the whole loop's
+    Jacobian), in cfc_jax.twin and in a sweep's twins."""
+    p = cfc_jax.paper_params(profile="uniform", **fields)
+    r = cfc_jax.simulate(p, "full", t_final=1.0)
+    assert bool(r.diverged) == diverges
+    tw = cfc_jax.twin(p, "full", 1.0)
+    assert bool(tw.stable) is not diverges and bool(tw.at_rest) is not diverges
+    assert bool(cfc_jax.twin(p, "reduced", 1.0).stable)  # the reduced model has no arm
 
 
 @pytest.mark.parametrize("profile", cfc_jax.PROFILES)
@@ -328,11 +346,11 @@ def test_rule3_a_twin_for_every_profile_where_the_run_ends_at_rest_and_none_wher
 def test_rule3_the_command_line_shows_the_twin_of_what_ran_or_says_there_is_none(cli, capsys, tmp_path):
     from cfc_jax.cli import main
 
-    args = ["--set", "payload=0.5", "--set", "arm_error=0.1", "--set", "t_final=2", "--quiet", "--json"]
+    args = ["--set", "payload=0.5", "--set", "arm_error=0.05", "--set", "t_final=2", "--quiet", "--json"]
     capsys.readouterr()
     assert main(["simulate", "--model", "full", *args, "--out", str(tmp_path / "a")]) == 0
     summary = json.loads(capsys.readouterr().out)
-    tw = cfc_jax.twin(cfc_jax.paper_params(payload=0.5, arm_error=0.1), "full", 2.0)
+    tw = cfc_jax.twin(cfc_jax.paper_params(payload=0.5, arm_error=0.05), "full", 2.0)
     shown = summary["closed_form"]["full"]
     assert shown["F_err"] == pytest.approx(float(tw.steady.F_err), rel=1e-12)
     assert shown["F_bias"] == pytest.approx(float(tw.F_bias), rel=1e-12) and shown["at_rest"]

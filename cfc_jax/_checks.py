@@ -166,6 +166,9 @@ def whole_number(name: str, value, minimum: int = 0, integral_floats: bool = Fal
 def seconds(name: str, value, accepted: str = "") -> float:
     """``value`` as a positive finite number of seconds; ``accepted`` names what else the
     caller takes (``", None or 'auto'"``)."""
+    if not is_concrete(value):
+        raise InputError(f"{name} must be a concrete number of seconds (it decides the run's length or steps), not a "
+                         "value traced by jax.jit, vmap or grad: close over it, or mark it static.")
     bad = InputError(f"{name} must be a positive finite number of seconds{accepted}, got {value!r}.")
     try:
         v = real_number(name, value)

@@ -43,10 +43,21 @@ class TrackingCost:
                 v = np.asarray(w, dtype=float)
                 if v.shape != () or not np.isfinite(v) or v < 0:
                     raise InputError(f"tracking_cost: {name} must be a finite number >= 0, got {w!r}.")
+                fin = jnp.finfo(jnp.result_type(float))
+                if v > float(fin.max) or 0 < v < float(fin.tiny):
+                    raise InputError(f"tracking_cost: {name} = {float(v):g} {'overflows' if v > 1 else 'computes as 0 in'} "
+                                     f"{jnp.result_type(float)}, the precision JAX computes in (jax_enable_x64 for "
+                                     "float64); scale the weights together.")
+        times = []
         for name, t in (("t_start", t_start), ("t_end", t_end)):
+            if isinstance(t, (np.ndarray, np.generic, jax.Array)) and not isinstance(t, jax.core.Tracer) and t.ndim == 0 \
+                    and np.asarray(t).dtype.kind in "iuf":
+                t = float(t)  # a 0-d array of a time is the time
+            times.append(t)
             if (t is not None or name == "t_start") and not (
                     isinstance(t, (int, float, np.integer, np.floating)) and not isinstance(t, bool) and math.isfinite(t)):
                 raise InputError(f"tracking_cost: {name} must be a finite number of seconds, got {t!r}.")
+        t_start, t_end = times
         if t_end is not None and t_end < t_start:
             raise InputError(f"tracking_cost: t_end={t_end} s is before t_start={t_start} s.")
         self.w_F, self.w_xi, self.w_u, self.t_start, self.t_end = w_F, w_xi, w_u, t_start, t_end
@@ -58,6 +69,11 @@ class TrackingCost:
         return m
 
     def __call__(self, r: Rollout):
+        if not isinstance(r, Rollout):
+            raise InputError(f"a tracking_cost takes a cfc_jax.Rollout (what simulate returns), got {type(r).__name__}.")
+        if np.ndim(r.t) != 1:
+            raise InputError(f"a tracking_cost scores one run (t of shape (T,)), but this Rollout is batched (t of shape "
+                             f"{np.shape(r.t)}): jax.vmap(cost)(rollouts) gives one cost per run.")
         m = self.window_mask(r.t)
         val = self.w_F * r.F_err**2 + self.w_xi * r.xi**2 + self.w_u * r.U_F**2
         m = m & jnp.isfinite(val)

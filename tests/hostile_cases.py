@@ -400,6 +400,11 @@ API_REFUSALS = [
     ("rest_bias(P, 0.44, 0.0)", "stretched"),
     ("initial_state(P.replace(c0=5.0), 'full')", "initial_state: the tool at (c_tau, c_n) = (5, 0) m"),
     ("rest_bias(P, 0.2, 0.0, iterations=10**9)", "iterations must be at most 1000"),
+    ("C(jax.vmap(lambda k: simulate(Q.replace(k_k=k), t_final=0.05))(jnp.ones(2) * 1e3))", "jax.vmap(cost)"),
+    ("C(P)", "Rollout"),
+    ("jax.jit(lambda t: twin(P, 'reduced', t))(10.0)", "concrete number of seconds"),
+    ("jax.jit(lambda t: simulate(P, t_final=t))(0.05)", "concrete number of seconds"),
+    ("jax.jit(lambda t: Board(control_period=t))(1e-3)", "concrete number of seconds"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -493,6 +493,23 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
         with pytest.raises(InputError, match="t overflows float32"):
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
+@pytest.mark.parametrize("weights, said", [(dict(w_F=1e39), "w_F = 1e+39 overflows float32"),
+                                           (dict(w_xi=1e-46), "w_xi = 1e-46 computes as 0 in float32")])
+def test_rule5_a_cost_weight_beyond_float32_is_refused_where_jax_computes_in_float32(weights, said):
+    from helpers import enable_x64
+
+    with enable_x64(False):
+        with pytest.raises(InputError, match=said):
+            cfc_jax.tracking_cost(**weights)
+
+
+def test_rule2_a_cost_window_given_as_a_0d_array_is_its_time():
+    r = cfc_jax.simulate(cfc_jax.paper_params(), t_final=0.1)
+    plain = float(cfc_jax.tracking_cost(t_start=0.05, t_end=0.08)(r))
+    for a, b in ((np.array(0.05), np.float32(0.08)), (jnp.array(0.05), jnp.array(0.08))):
+        assert float(cfc_jax.tracking_cost(t_start=a, t_end=b)(r)) == pytest.approx(plain, rel=1e-6)
+
+
 @pytest.mark.parametrize("fields", [dict(k_e=1e7), dict(k_k=0.0, k_c=0.1)])
 def test_rule5_a_step_that_overshoots_at_contact_warns_and_the_automatic_step_does_not(fields):
     """The reduced loop's rate jumps where the tool meets the surface; a step across the jump

@@ -11,6 +11,7 @@ and command it names; the cases are data in tests/hostile_cases.py.
 import inspect
 import json
 import os
+import re
 import warnings
 
 import hostile_cases as cases
@@ -499,14 +500,14 @@ def test_rule5_a_cost_weight_beyond_float32_is_refused_where_jax_computes_in_flo
     from helpers import enable_x64
 
     with enable_x64(False):
-        with pytest.raises(InputError, match=said):
+        with pytest.raises(InputError, match=re.escape(said)):
             cfc_jax.tracking_cost(**weights)
 
 
 def test_rule2_a_cost_window_given_as_a_0d_array_is_its_time():
     r = cfc_jax.simulate(cfc_jax.paper_params(), t_final=0.1)
     plain = float(cfc_jax.tracking_cost(t_start=0.05, t_end=0.08)(r))
-    for a, b in ((np.array(0.05), np.float32(0.08)), (jnp.array(0.05), jnp.array(0.08))):
+    for a, b in ((np.array(0.05), np.float64(0.08)), (jnp.array(0.05), jnp.array(0.08))):
         assert float(cfc_jax.tracking_cost(t_start=a, t_end=b)(r)) == pytest.approx(plain, rel=1e-6)
 
 

@@ -52,6 +52,7 @@ from ._planning import (
 )
 from ._rollout import Rollout
 from ._stability import max_stable_dts
+from ._store import why_unreadable
 from ._workspace import check_workspace
 
 
@@ -398,7 +399,7 @@ def _load_checkpoint(path, ident, treedef, n_leaves):
                              value=np.asarray(z["value"]), grad=np.asarray(z["grad"]),
                              healthy=float(z["healthy"]))
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        why = f"it cannot be read ({type(e).__name__}: {e})"
+        why = f"it cannot be read ({why_unreadable(e)})"
     if why:
         raise InputError(f"checkpoint file {path} cannot be resumed: {why}. Delete it, or use another path "
                          "(the CLI: --force) to start over.")

@@ -62,8 +62,18 @@ def load_result(path: str) -> tuple[dict, dict, dict, dict, dict]:
             metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric:")}
             cf = {k[12:]: z[k] for k in z.files if k.startswith("closed_form:")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise InputError(f"{path} is not a cfc_jax sweep result ({type(e).__name__}: {e}).") from None
+        raise InputError(f"{path} is not a cfc_jax sweep result ({why_unreadable(e)}).") from None
     return coords, metrics, cf, meta["units"], meta["info"]
+
+
+def why_unreadable(e: Exception) -> str:
+    """What NumPy's refusal to load a file means here (its text for a file that is not an .npz
+    archive speaks of pickled data and of loading it unsafely, which is no advice to give)."""
+    if isinstance(e, ValueError) and "pickle" in str(e):
+        return "it is not an .npz archive"
+    if isinstance(e, KeyError):
+        return f"it is an .npz archive without {e}"
+    return f"{type(e).__name__}: {e}"
 
 
 def read_chunk(path: str, ident_sha: str, n: int, index: int, names) -> dict:
@@ -80,7 +90,7 @@ def read_chunk(path: str, ident_sha: str, n: int, index: int, names) -> dict:
                 if len(out) != len(names) or any(v.shape != (n,) for v in out.values()):
                     why = f"it does not hold the {n} results of every metric"
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        why = f"it cannot be read ({type(e).__name__}: {e})"
+        why = f"it cannot be read ({why_unreadable(e)})"
     if why:
         raise InputError(f"chunk file {path} is damaged or foreign: {why}. Delete it (it is recomputed), "
                          "or rerun with force=True (--force) to recompute the sweep.")

@@ -359,8 +359,14 @@ def plan_everywhere(params: Params, grid: dict, out: str | None = None, force: b
     def check_out():
         if out is not None:
             _store.check_store_folder(out)
-            if not force:
-                _store.check_manifest(out, plan.identity)
+            if not force and _store.check_manifest(out, plan.identity):
+                # and its chunks, which the run reads back: a damaged one is refused now,
+                # before the command line rewrites anything of the interrupted run's folder
+                for c in range(plan.n_chunks):
+                    path = _store.chunk_path(os.path.join(out, "chunks"), c)
+                    if os.path.exists(path):
+                        lo, hi = plan.chunk_range(c)
+                        _store.read_chunk(path, plan.identity_sha256, hi - lo, c, tuple(METRIC_UNITS))
 
     _processes.shared(check_out, "sweep")
     return plan

@@ -405,6 +405,7 @@ API_REFUSALS = [
     ("jax.jit(lambda t: twin(P, 'reduced', t))(10.0)", "concrete number of seconds"),
     ("jax.jit(lambda t: simulate(P, t_final=t))(0.05)", "concrete number of seconds"),
     ("jax.jit(lambda t: Board(control_period=t))(1e-3)", "concrete number of seconds"),
+    ("SweepResult.load('/etc/hostname')", "is not an .npz archive"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -627,25 +627,29 @@ def test_rule4_a_store_is_resumed_only_by_the_same_grid_in_the_same_order(tmp_pa
     np.testing.assert_array_equal(first.xi_ss, again.xi_ss)
 
 
-def test_rule8_a_rerun_refused_by_its_store_writes_nothing(capsys, tmp_path):
+@pytest.mark.parametrize("damage, said", [("manifest", "holds a different sweep"), ("chunk", "is damaged or foreign")])
+def test_rule8_a_rerun_refused_by_its_store_writes_nothing(capsys, tmp_path, damage, said):
     """An interrupted sweep's folder whose store holds another sweep (here its manifest's
-    identity edited, as another code version would leave it): refused before VERSION or
-    scenario.toml is rewritten."""
+    identity edited, as another code version would leave it) or a damaged chunk: refused
+    before VERSION or scenario.toml is rewritten."""
     from cfc_jax.cli import main
 
     out = tmp_path / "o"
     args = ["sweep", "--grid", "k_k=1000:3000:4", "--set", "t_final=0.05", "--quiet", "--out", str(out)]
     assert main(args) == 0
     os.remove(out / "summary.json")
-    manifest = out / "sweep" / "manifest.json"
-    m = json.loads(manifest.read_text())
-    m["identity"]["t_final"] = 0.06
-    manifest.write_text(json.dumps(m))
+    if damage == "manifest":
+        manifest = out / "sweep" / "manifest.json"
+        m = json.loads(manifest.read_text())
+        m["identity"]["t_final"] = 0.06
+        manifest.write_text(json.dumps(m))
+    else:
+        next((out / "sweep" / "chunks").iterdir()).write_text("garbage\n")
     (out / "VERSION").write_text("the version that wrote the store\n")
     before = {f: (out / f).read_bytes() for f in ("VERSION", "scenario.toml")}
     capsys.readouterr()
     assert main(args) == 2
-    assert "holds a different sweep" in capsys.readouterr().err
+    assert said in capsys.readouterr().err
     assert {f: (out / f).read_bytes() for f in before} == before
 
 

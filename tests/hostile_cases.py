@@ -169,6 +169,8 @@ CLI_REFUSALS = [
     (["simulate", "--set", "seed=9223372036854775808"], ["seed must be below 2**63"]),
     (["simulate", "--set", "seed=3"], ["seed = 3 draws the measurement noise", "asks for none"]),
     (["sweep", "--grid", "profile=1,2"], ["grid axis 'profile' is a choice"]),
+    (["simulate", "--set", "model=full", "--set", "sigma_q=0.001"], ["no sensors", "--set sensor_period"]),
+    (["sweep", "--grid", "sigma_F=0,0.1", "--set", "model=full"], ["no sensors", "--set sensor_period"]),
     (["sweep", "--set", "seed=3", "--grid", "k_c=400,500"], ["seed = 3", "leave seed out"]),
     (["simulate", "--set", "control_period='1e-3'"], ["control_period", "number"]),
     (["simulate", "--set", "control_period=true"], ["control_period", "number"]),

@@ -275,6 +275,10 @@ def board_settings(scenario: dict) -> dict:
     for (``sigma_F`` or ``sigma_q`` > 0 in ``[params]``, the grid or the optimization's
     scenarios), ``key = jax.random.key(seed)`` (seed 0 by default)."""
     named = {k: scenario[k] for k in ("control_period", "sensor_period", "delay") if k in scenario}
+    if noise_asked(scenario) and not ({"control_period", "sensor_period"} & set(named)):
+        raise ScenarioError("sigma_F or sigma_q > 0 draws measurement noise per sensor sample, and this scenario has "
+                            "no sensors: give sensor_period (e.g. --set sensor_period=1e-4) with model = 'full', or "
+                            "set sigma_F and sigma_q to 0.")
     kw = {"board": Board(**named)} if named else {}
     if noise_asked(scenario):
         kw["key"] = jax.random.key(int(scenario.get("seed", 0)))

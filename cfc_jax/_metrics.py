@@ -21,6 +21,7 @@ from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._params import Params, check_one_set
 from ._rollout import Rollout, healthy, start_flags, system
+from ._trajectory import desired_tangential
 
 # ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
 SETTLED_WINDOW = 0.1
@@ -63,6 +64,8 @@ class Accumulators(NamedTuple):
     xi_hi: Any
     n_win: Any  # steps in the window
     n_win_contact: Any  # of which in contact
+    e_lo: Any  # smallest and largest tangential error c_tau - c_tau_d [m]
+    e_hi: Any
 
 
 class PackedAccumulators(NamedTuple):
@@ -80,25 +83,29 @@ class PackedAccumulators(NamedTuple):
     window_F: Any  # F_lo + i F_hi
     window_xi: Any  # xi_lo + i xi_hi
     n_win_contact: Any
+    window_e: Any  # e_lo + i e_hi
 
 
 def _pack(a: Accumulators) -> PackedAccumulators:
     c = jax.lax.complex
     return PackedAccumulators(a.n_def, a.t_enter, a.n_win, c(a.sum_F2, a.n_free), c(a.xi_ext, a.xi_dot_max), c(a.F_lo, a.F_hi),
-                    c(a.xi_lo, a.xi_hi), a.n_win_contact)
+                    c(a.xi_lo, a.xi_hi), a.n_win_contact, c(a.e_lo, a.e_hi))
 
 
 def _unpack(c: PackedAccumulators) -> Accumulators:
     re, im = jnp.real, jnp.imag
     return Accumulators(c.n_def, im(c.defect_sums), re(c.defect_sums), re(c.defect_peaks), im(c.defect_peaks), c.t_enter,
-                re(c.window_F), im(c.window_F), re(c.window_xi), im(c.window_xi), c.n_win, c.n_win_contact)
+                re(c.window_F), im(c.window_F), re(c.window_xi), im(c.window_xi), c.n_win, c.n_win_contact,
+                re(c.window_e), im(c.window_e))
 
 
 def _init_accumulators(sig) -> PackedAccumulators:
     z = jnp.zeros_like(sig["xi"])
     # what depends on c_tau and time only starts (and, for most grids, stays) unbatched
     u = jnp.zeros_like(sig["c_tau"])
-    return _pack(Accumulators(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z))
+    e = jnp.zeros_like(sig["c_tau"])
+    return _pack(Accumulators(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z,
+                              e + jnp.inf, e - jnp.inf))
 
 
 def _defect_step(t, sig, c: PackedAccumulators) -> PackedAccumulators:
@@ -114,13 +121,15 @@ def _defect_step(t, sig, c: PackedAccumulators) -> PackedAccumulators:
     )
 
 
-def _window_step(t, sig, c: PackedAccumulators) -> PackedAccumulators:
+def _window_step(p, t, sig, c: PackedAccumulators) -> PackedAccumulators:
     xi, F, contact = sig["xi"], sig["F_en"], sig["in_contact"]
+    e = sig["c_tau"] - desired_tangential(p, t)[0]  # (at rest: the tool still along the path)
     re, im = jnp.real, jnp.imag
     return c._replace(
         window_F=jax.lax.complex(jnp.minimum(re(c.window_F), F), jnp.maximum(im(c.window_F), F)),
         window_xi=jax.lax.complex(jnp.minimum(re(c.window_xi), xi), jnp.maximum(im(c.window_xi), xi)),
         n_win=c.n_win + 1.0, n_win_contact=c.n_win_contact + contact.astype(c.n_win_contact.dtype),
+        window_e=jax.lax.complex(jnp.minimum(re(c.window_e), e), jnp.maximum(im(c.window_e), e)),
     )
 
 
@@ -149,7 +158,8 @@ def _update_accumulators(p, steps, acc: PackedAccumulators, t_window) -> PackedA
         return branch
 
     acc = jax.lax.cond(functools.reduce(jnp.logical_or, ms), fold(_defect_step, ms), lambda a: a, acc)
-    return jax.lax.cond(functools.reduce(jnp.logical_or, ws), fold(_window_step, ws), lambda a: a, acc)
+    return jax.lax.cond(functools.reduce(jnp.logical_or, ws), fold(functools.partial(_window_step, p), ws),
+                        lambda a: a, acc)
 
 
 def _metrics_scan(p: Params, *, model: str, integrator: str, dt, n_seg: int, save_every: int, sampling=None,
@@ -271,7 +281,7 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     window = SETTLED_WINDOW * ts[-1]
     dF, dxi = acc.F_hi - acc.F_lo, acc.xi_hi - acc.xi_lo
     is_settled = (~bad & contact_steady & (dF + drift_left(dF, window, tau) <= F_scale)
-                  & (dxi + drift_left(dxi, window, tau) <= xi_scale))
+                  & (dxi + drift_left(dxi, window, tau) <= xi_scale) & (acc.e_hi - acc.e_lo <= xi_scale))
 
     return dict(
         xi_ss=ok(xi_end),
@@ -321,7 +331,8 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     the normal force and ``xi`` each stay within ``rtol`` of their scale
     (``max(|F_end|, |F_en|)`` [N]; ``max(|xi|, |F_end| / k_e)`` [m]), together with what an
     exponential approach at the normal loop's time constant (``slow_time_constant``) has still
-    to go after moving that much in the window, and contact neither starts nor ends. A
+    to go after moving that much in the window, the tangential error ``c_tau - c_tau_d`` stays
+    within the band of ``xi``, and contact neither starts nor ends. A
     diverged run is not settled. A bounded run that oscillates (the tool bouncing on the
     surface) or approaches slowly is not either.
 
@@ -359,6 +370,10 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
         reasons.append(f"F_en varies by {dF:.3g} N (band {sF:.3g} N)")
     if dxi > sxi:
         reasons.append(f"xi varies by {dxi:.3g} m (band {sxi:.3g} m)")
+    with jax.ensure_compile_time_eval():
+        e = np.asarray(rollout.c_tau)[m] - np.asarray(desired_tangential(params, jnp.asarray(t[m]))[0])
+    if float(np.ptp(e)) > sxi:  # the tool swings along the surface about its path
+        reasons.append(f"c_tau - c_tau_d varies by {float(np.ptp(e)):.3g} m (band {sxi:.3g} m)")
     if not reasons:  # within the bands: and what the loop's slowest approach has still to go
         tau = float(slow_time_constant(params, bool(c.any())))
         W = float(t[m][-1] - t[m][0])

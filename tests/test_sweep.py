@@ -86,6 +86,19 @@ def test_a_slow_approach_is_not_settled_and_what_is_left_is_said():
     assert cfc_jax.settled(cfc_jax.simulate(p, t_final=10.0), p)["settled"] is True
 
 
+def test_a_tool_swinging_along_the_surface_is_not_settled():
+    """A lightly damped tangential loop (k_V = 0.2 1/s against k_P = 50 1/s^2: damping ratio
+    0.014) rings by 2 mm along the path after it stops, while the normal force stays constant
+    to 1e-12 N: not at rest, in settled() and in the sweep; a well damped one (k_V = 20) is."""
+    p = cfc_jax.paper_params(profile="uniform", t_c1=0.0, t_c2=0.2, t_c3=0.2, t_c4=0.2)
+    ringing = p.replace(k_V=0.2)
+    s = cfc_jax.settled(cfc_jax.simulate(ringing, "full", t_final=1.0), ringing)
+    assert s["settled"] is False and "c_tau - c_tau_d varies" in s["reason"] and s["F_en_range"] < 1e-6
+    res = cfc_jax.sweep(p, {"k_V": [0.2, 20.0]}, model="full", t_final=1.0, progress=False)
+    assert res.settled.tolist() == [False, True]
+    assert cfc_jax.settled(cfc_jax.simulate(p.replace(k_V=20.0), "full", t_final=1.0), p)["settled"] is True
+
+
 @pytest.mark.parametrize("compiler", ["tests", "users", "one step per iteration"])
 def test_chunked_equals_unchunked_bit_for_bit(compiler, monkeypatch):
     # "users": the sweep's programs compiled as in a user's process (vectorized, FMAs), not

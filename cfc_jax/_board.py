@@ -213,6 +213,10 @@ def plan(p: Params, model: str, dt: float, t_final: float, board: Board = CONTIN
                          "continuous exact-cancellation limit (section 4).")
     n_s = 1 if board.sensor_period is None else _whole("sensor_period", board.sensor_period, dt)
     n_c = n_s if board.control_period is None else _whole("control_period", board.control_period, dt)
+    for name, n in (("sensor_period", n_s), ("control_period", n_c)):
+        if n * dt >= t_final and n > 1:  # (no sample or control update after the start)
+            raise InputError(f"{name}={n * dt:g} s is not shorter than the run (t_final={t_final:g} s): nothing is "
+                             "sampled or updated after t = 0.")
     if delay * n_s * dt >= t_final:
         raise InputError(f"delay={delay} sensor periods ({delay * n_s * dt:g} s) is not shorter than the run "
                          f"(t_final={t_final:g} s).")

@@ -408,6 +408,9 @@ API_REFUSALS = [
     ("jax.jit(lambda t: simulate(P, t_final=t))(0.05)", "concrete number of seconds"),
     ("jax.jit(lambda t: Board(control_period=t))(1e-3)", "concrete number of seconds"),
     ("SweepResult.load('/etc/hostname')", "is not an .npz archive"),
+    ("simulate(P, 'full', t_final=0.01, board=Board(control_period=1e-3, sensor_period=0.02))",
+     "sensor_period=0.02 s is not shorter than the run"),
+    ("simulate(P, 'full', t_final=0.01, board=Board(control_period=0.01))", "control_period=0.01 s is not shorter"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

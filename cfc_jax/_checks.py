@@ -57,6 +57,9 @@ def real_dtype(name: str, value) -> None:
                          f"({value}).")
     if isinstance(value, int) and not -1e308 < value < 1e308:
         raise InputError(f"{name} must be a real number or an array of them, got an integer beyond the float range.")
+    if isinstance(value, int) and not -2**63 <= value < 2**63:  # NumPy would hold it as an object
+        raise InputError(f"{name} = an integer of {len(str(abs(value)))} digits is beyond 64-bit integers; give it as "
+                         f"a float ({float(value):.3g}).")
     dtype = getattr(value, "dtype", None)
     if dtype is None:
         try:

@@ -411,6 +411,7 @@ API_REFUSALS = [
     ("simulate(P, 'full', t_final=0.01, board=Board(control_period=1e-3, sensor_period=0.02))",
      "sensor_period=0.02 s is not shorter than the run"),
     ("simulate(P, 'full', t_final=0.01, board=Board(control_period=0.01))", "control_period=0.01 s is not shorter"),
+    ("sincos(2**1000)", "an integer of 302 digits"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

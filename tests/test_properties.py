@@ -181,8 +181,8 @@ def test_the_tests_compiler_computes_what_users_get():
     # the sweep's program with options of its own (cfc_jax.compiler_options with the model and dtype)
     users = {**USERS_XLA, **cfc_jax.compiler_options()}
     sweep_users = {**USERS_XLA, **_compiler_options("reduced", jnp.float64)}
-    cases = [(name, f, args, users) for name, (f, args) in _compiler_cases().items()]
-    cases += [("sweep as cfc_jax.sweep compiles it", *_compiler_cases()["sweep"], sweep_users)]
+    # (the sweep's program as cfc_jax.sweep compiles it: with its own options only)
+    cases = [(name, f, args, sweep_users if name == "sweep" else users) for name, (f, args) in _compiler_cases().items()]
     for name, f, args, options in cases:
         lowered = jax.jit(f).lower(*args)
         ours = lowered.compile()(*args)

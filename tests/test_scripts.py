@@ -43,9 +43,26 @@ def _main(script, *args):
 @pytest.mark.parametrize("script", ["fig5_7_surfaces.py", "fig10_12_case_studies.py", "fig14_full_model.py",
                                     "stability_map.py", "optimize_gains.py", "controller_board.py"])
 def test_help(script):
-    if not os.path.exists(os.path.join(ROOT, "sweeps", script)):
-        pytest.skip(f"{script} not written yet")
-    out = _run(script, "--help")
+    # one script as a user runs it (a fresh interpreter), the others' main() in this process
+    if script == "fig14_full_model.py":
+        out = _run(script, "--help")
+    else:
+        import contextlib
+        import importlib.util
+        import io
+
+        spec = importlib.util.spec_from_file_location(f"_script_{script[:-3]}", os.path.join(ROOT, "sweeps", script))
+        mod = importlib.util.module_from_spec(spec)
+        sys.path.insert(0, os.path.join(ROOT, "sweeps"))
+        buf = io.StringIO()
+        try:
+            spec.loader.exec_module(mod)
+            with pytest.raises(SystemExit) as e, contextlib.redirect_stdout(buf):
+                mod.main(["--help"])
+        finally:
+            sys.path.remove(os.path.join(ROOT, "sweeps"))
+        assert e.value.code == 0
+        out = buf.getvalue()
     assert "--out" in out and "example:" in out
 
 

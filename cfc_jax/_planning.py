@@ -222,16 +222,19 @@ def plan_steps(t_final, dt: float, save_every) -> tuple[float, int, int, int]:
         raise InputError(f"t_final / dt = {steps:.3g} steps exceeds the {MAX_STEPS:,} steps one run can take "
                          f"(and would take hours); use a larger dt or a shorter t_final.")
     n_steps = max(1, int(round(steps)))
-    if abs(n_steps - steps) > 0.01 * steps:
-        raise InputError(f"t_final={t_final:g} s is {steps:.4g} steps of dt={dt:g} s: a whole number of steps would "
-                         f"cut or stretch it by more than 1 % (to {n_steps * dt:g} s); give a t_final that dt divides.")
+    # a whole number of steps, to round-off: a horizon cut or stretched by a step would end the
+    # run elsewhere than its twin, the defect's edge between them (a 1 % tolerance ran 3.98 s
+    # as 4.018 s, into the cavity)
+    if abs(n_steps - steps) > 1e-6 * steps:
+        raise InputError(f"t_final={t_final:g} s is {steps:.7g} steps of dt={dt:g} s: a whole number of steps would "
+                         f"cut or stretch it (to {n_steps * dt:g} s); give a t_final that dt divides.")
     save_every = whole_number("save_every", 1 if save_every is None else save_every, 1, integral_floats=True)
     if save_every > n_steps:
         raise InputError(f"save_every={save_every} is more than the run's {n_steps} steps "
                          f"(t_final={t_final:g} s, dt={dt:g} s): nothing after t = 0 would be saved.")
     n_seg = math.ceil(n_steps / save_every)
     run = n_seg * save_every
-    if run - n_steps > 0.01 * n_steps:
+    if run != n_steps:
         raise InputError(
             f"save_every={save_every} does not divide the run's {n_steps} steps: the horizon would stretch "
             f"from {t_final:g} s to {run * dt:g} s. Use a save_every that divides {n_steps}, or adjust t_final."

@@ -65,8 +65,8 @@ def test_simulate_refuses_unstable_step():
     with pytest.raises(ValueError, match=r"rk4 stability bound dt_max=.* s"):
         cfc_jax.simulate(p, "full", t_final=0.01, dt=2 * bound)
     # the bound is real: just above it a run diverges, just below it does not
-    hi = cfc_jax.simulate(p, "full", t_final=0.5, dt=1.3 * bound, check_stability=False)
-    lo = cfc_jax.simulate(p, "full", t_final=0.5, dt=0.9 * bound)
+    hi = cfc_jax.simulate(p, "full", t_final=600 * 1.3 * bound, dt=1.3 * bound, check_stability=False)
+    lo = cfc_jax.simulate(p, "full", t_final=600 * 0.9 * bound, dt=0.9 * bound)
     assert bool(hi.diverged) and not bool(lo.diverged)
     # reduced model: off contact -k_k / k_c (eq 53), in contact -(k_FP k_e + k_k) / (k_FV k_e + k_c)
     for q, lam_expected, label in [

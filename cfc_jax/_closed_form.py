@@ -185,6 +185,7 @@ def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     xi = jnp.where(in_contact, xi_C, xi_N)
     xi0 = xi_0(p)
     F_en = jnp.where(in_contact, p.k_e * (xi_C + xi0 - h), 0.0 * xi_C)
+    xi, F_en = _nan_where_nan(xi, h, F_bias), _nan_where_nan(F_en, h, F_bias)
     return SteadyState(
         xi=xi,
         F_err=p.F_end - F_en,
@@ -193,6 +194,13 @@ def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
         tau=jnp.where(in_contact, cC / aC, tau_N),
         in_contact=in_contact,
     )
+
+
+def _nan_where_nan(value, *inputs):
+    """``value``, NaN where an input is NaN (traced: a concrete NaN is refused): a branch
+    picked by a comparison with NaN (false) gave a finite, plausible value."""
+    bad = functools.reduce(jnp.logical_or, [jnp.isnan(v) for v in inputs if v is not None], False)
+    return jnp.where(bad, jnp.nan, value)
 
 
 def _expm1_ratio(x):
@@ -307,7 +315,7 @@ def edge_jump(p: Params, h=None):
     alpha = p.k_FV * p.k_e / (p.k_FV * p.k_e + p.k_c)
     keeps = d_flat + (alpha - 1.0) * h <= 0
     ds = jnp.where(keeps, h, d_flat / (1.0 - alpha))
-    return xi_flat + alpha * ds
+    return _nan_where_nan(xi_flat + alpha * ds, h)
 
 
 @takes_params
@@ -324,7 +332,7 @@ def peak_rate(p: Params, h=None, xi_init=None):
     start_in, (a0, b0, c0), (_, _, c1), _, _, crosses = _response(p, h, xi_init)
     rate0 = jnp.abs(b0 - a0 * xi_init) / c0
     rate_sw = jnp.abs(contact_margin(p, h)) / c1
-    return jnp.maximum(rate0, jnp.where(crosses, rate_sw, 0.0))
+    return _nan_where_nan(jnp.maximum(rate0, jnp.where(crosses, rate_sw, 0.0)), h, xi_init)
 
 
 # The sweep measures the peak rate in the defect window, which opens 5 edge widths past the

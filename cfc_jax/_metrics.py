@@ -26,6 +26,11 @@ from ._trajectory import desired_tangential
 # ``settled``: the last SETTLED_WINDOW of the run must stay within SETTLED_RTOL of its scale.
 SETTLED_WINDOW = 0.1
 SETTLED_RTOL = 0.01
+# fewer samples (saved, or steps in the sweep) in the window tell nothing of rest
+MIN_WINDOW_SAMPLES = 3
+# [m] the tangential error's band never below a nanometre: with F_end = 0 the band of xi is
+# 1e-17 m and the integration's round-off along the path (1e-14 m) exceeded it
+TANGENTIAL_FLOOR = 1e-9
 SETTLING_BAND = 0.02
 METRIC_UNITS = {
     "xi_ss": "m",
@@ -281,7 +286,9 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     window = SETTLED_WINDOW * ts[-1]
     dF, dxi = acc.F_hi - acc.F_lo, acc.xi_hi - acc.xi_lo
     is_settled = (~bad & contact_steady & (dF + drift_left(dF, window, tau) <= F_scale)
-                  & (dxi + drift_left(dxi, window, tau) <= xi_scale) & (acc.e_hi - acc.e_lo <= xi_scale))
+                  & (dxi + drift_left(dxi, window, tau) <= xi_scale)
+                  & (acc.e_hi - acc.e_lo <= jnp.maximum(xi_scale, TANGENTIAL_FLOOR))
+                  & (acc.n_win >= MIN_WINDOW_SAMPLES))
 
     return dict(
         xi_ss=ok(xi_end),
@@ -355,7 +362,7 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
     if bool(np.asarray(rollout.diverged)):
         return {"settled": False, "reason": f"diverged at t = {float(rollout.t_diverged):.4g} s",
                 "t_window": [float(t[m][0]), float(t[-1])], "F_en_range": None, "xi_range": None}
-    if int(m.sum()) < 3:
+    if int(m.sum()) < MIN_WINDOW_SAMPLES:
         return {"settled": False, "reason": f"only {int(m.sum())} saved sample(s) in the last {window:.0%} of the run: "
                 "save more often to tell", "t_window": [float(t[m][0]), float(t[-1])], "F_en_range": None,
                 "xi_range": None}
@@ -372,8 +379,8 @@ def settled(rollout: Rollout, params: Params, window: float = SETTLED_WINDOW, rt
         reasons.append(f"xi varies by {dxi:.3g} m (band {sxi:.3g} m)")
     with jax.ensure_compile_time_eval():
         e = np.asarray(rollout.c_tau)[m] - np.asarray(desired_tangential(params, jnp.asarray(t[m]))[0])
-    if float(np.ptp(e)) > sxi:  # the tool swings along the surface about its path
-        reasons.append(f"c_tau - c_tau_d varies by {float(np.ptp(e)):.3g} m (band {sxi:.3g} m)")
+    if float(np.ptp(e)) > max(sxi, TANGENTIAL_FLOOR):  # the tool swings along the surface about its path
+        reasons.append(f"c_tau - c_tau_d varies by {float(np.ptp(e)):.3g} m (band {max(sxi, TANGENTIAL_FLOOR):.3g} m)")
     if not reasons:  # within the bands: and what the loop's slowest approach has still to go
         tau = float(slow_time_constant(params, bool(c.any())))
         W = float(t[m][-1] - t[m][0])

@@ -206,7 +206,7 @@ class Params:
                     raise InputError(f"Params.{name} = {arr[lost].flat[0] if arr.ndim else arr:g} is below the smallest "
                                      f"normal {value.dtype} ({tiny:g}) and computes as 0"
                                      + (" (jax_enable_x64 computes in float64)" if value.dtype == jnp.float32 else "")
-                                     + "; give 0 or a larger value.")
+                                     + "; give a larger value.")
             object.__setattr__(self, name, value)
         shapes = {k: np.shape(getattr(self, k)) for k in ARRAY_FIELDS}
         try:

@@ -128,6 +128,12 @@ def _grid_axes(params: Params, grid: dict) -> dict:
     arm = [n for n in ("a1", "a2", "a3") if n in axes]
     if len(arm) > 1:  # the inertia's joint rule (a1 a3 > a2^2) over every combination of its axes
         check_values(params, **dict(zip(arm, np.meshgrid(*[axes[n] for n in arm], indexing="ij"))))
+    # and what Params checks in the working precision (a value that overflows it, a positive one
+    # it flushes to 0, k_FP k_e beyond its range): each axis whole, then its largest values
+    # together (w_f = 1e-320 ran as 0, k_FP = 1e306 as NaN)
+    for name, v in axes.items():
+        params.replace(**{name: v})
+    params.replace(**{name: v[np.argmax(np.abs(v))] for name, v in axes.items()})
     return axes
 
 

@@ -414,6 +414,10 @@ API_REFUSALS = [
     ("sincos(2**1000)", "an integer of 302 digits"),
     ("simulate(P.replace(w_edge=1e-4), t_final=3.98, dt=1e-3, save_every=41)", "does not divide"),
     ("simulate(P, t_final=0.0995, dt=1e-3)", "whole number of steps"),
+    ("sweep(P, {'w_f': [2000.0, 1e-320]}, model='full', t_final=0.01)", "w_f"),
+    ("sweep(P, {'k_FP': [1.0, 1e306]}, t_final=0.01, check_stability=False)", "k_FP * k_e"),
+    ("sweep(P, {'k_FP': [1.0, 1e150], 'k_e': [1e3, 1e150]}, t_final=0.01, check_stability=False)", "k_FP * k_e"),
+    ("P.replace(k_P=1e-320)", "give a larger value"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -511,6 +511,13 @@ def test_rule2_a_cost_window_given_as_a_0d_array_is_its_time():
         assert float(cfc_jax.tracking_cost(t_start=a, t_end=b)(r)) == pytest.approx(plain, rel=1e-6)
 
 
+def test_rule5_a_traced_nan_gives_nan_closed_forms_not_a_plausible_number():
+    p = cfc_jax.paper_params()
+    for f in (lambda h: cfc_jax.steady_state(p, h=h).xi, lambda h: cfc_jax.steady_state(p, h=h).F_err,
+              lambda h: cfc_jax.edge_jump(p, h=h), lambda h: cfc_jax.peak_rate(p, h=h)):
+        assert np.isnan(float(jax.jit(f)(np.nan))) and np.isfinite(float(jax.jit(f)(-0.005)))
+
+
 @pytest.mark.parametrize("fields", [dict(k_e=1e7), dict(k_k=0.0, k_c=0.1)])
 def test_rule5_a_step_that_overshoots_at_contact_warns_and_the_automatic_step_does_not(fields):
     """The reduced loop's rate jumps where the tool meets the surface; a step across the jump

@@ -86,6 +86,17 @@ def test_a_slow_approach_is_not_settled_and_what_is_left_is_said():
     assert cfc_jax.settled(cfc_jax.simulate(p, t_final=10.0), p)["settled"] is True
 
 
+def test_settled_needs_steps_in_its_window_and_a_floor_for_round_off():
+    """Two steps of a 2 ms run say nothing of rest (the sweep called them settled with 99 % of
+    the approach to go); a run exactly at rest with F_end = 0 is settled (its bands shrink to
+    1e-17 m, below the path's round-off)."""
+    res = cfc_jax.sweep(cfc_jax.paper_params(k_c=5000.0), {"k_k": [24000.0]}, t_final=0.002, dt=1e-3, progress=False)
+    assert res.settled.tolist() == [False]
+    p0 = cfc_jax.paper_params(F_end=0.0)
+    assert cfc_jax.settled(cfc_jax.simulate(p0, t_final=10.0), p0)["settled"] is True
+    assert cfc_jax.sweep(p0, {"k_c": [500.0]}, t_final=10.0, progress=False).settled.tolist() == [True]
+
+
 def test_a_tool_swinging_along_the_surface_is_not_settled():
     """A lightly damped tangential loop (k_V = 0.2 1/s against k_P = 50 1/s^2: damping ratio
     0.014) rings by 2 mm along the path after it stops, while the normal force stays constant

@@ -57,9 +57,8 @@ def real_dtype(name: str, value) -> None:
                          f"({value}).")
     if isinstance(value, int) and not -1e308 < value < 1e308:
         raise InputError(f"{name} must be a real number or an array of them, got an integer beyond the float range.")
-    if isinstance(value, int) and not -2**63 <= value < 2**63:  # NumPy would hold it as an object
-        raise InputError(f"{name} = an integer of {len(str(abs(value)))} digits is beyond 64-bit integers; give it as "
-                         f"a float ({float(value):.3g}).")
+    if isinstance(value, int) and not -2**63 <= value < 2**63:  # a real number (reals() passes it as a float)
+        return
     dtype = getattr(value, "dtype", None)
     if dtype is None:
         try:
@@ -96,6 +95,8 @@ def reals(*names: str, finite: bool = False):
                     real_dtype(name, v)
                     if isinstance(v, (list, tuple)):
                         given[name] = v = np.asarray(v, dtype=float)
+                    if type(v) is int and not -2**63 <= v < 2**63:  # (JAX takes no integer beyond 64 bits)
+                        given[name] = v = float(v)
                     if finite and is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
                         raise InputError(f"{name} must be finite, got {_described(v)}.")
                     if finite and is_concrete(v) and not isinstance(v, jax.Array):  # JAX converts it to its float

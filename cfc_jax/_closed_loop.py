@@ -53,7 +53,7 @@ class FullState(NamedTuple):
 
 
 @takes_params
-@reals("F_d", "F_d_dot", "F_en", "chi", "s_dot", "c_n")
+@reals("F_d", "F_d_dot", "F_en", "chi", "s_dot", "c_n", finite=True)
 def reduced_normal_rate(p: Params, F_d, F_d_dot, F_en, chi, s_dot, c_n):
     r"""``c_n'`` [m/s] from the constraint ``U_n = U_v`` (eq 45), the reduced model.
 

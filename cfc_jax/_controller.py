@@ -35,7 +35,7 @@ class ForceControl(NamedTuple):
 
 
 @takes_params
-@reals("F_err", "F_err_dot", "xi", "xi_dot")
+@reals("F_err", "F_err_dot", "xi", "xi_dot", finite=True)
 def combined_force_control(p: Params, F_err, F_err_dot, xi, xi_dot) -> ForceControl:
     """Eqs (26), (27), (29) from the force error [N], its rate [N/s] and ``xi`` [m], ``xi'`` [m/s]."""
     U_n = p.k_FP * F_err + p.k_FV * F_err_dot

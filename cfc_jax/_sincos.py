@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import real_dtype
+from ._checks import InputError, real_dtype
 
 # float64: fdlibm's pi/2 split into 33 + 33 + 53 bits (s_sin.c / e_rem_pio2.c).
 _PIO2_1 = 1.57079632673412561417e00  # 0x3FF921FB 54400000
@@ -181,6 +181,13 @@ def sincos(x):
     ``d cos = -sin dx``. Complex, boolean and string values are refused (``InputError``).
     """
     real_dtype("x", x)
+    if type(x) is int and not -2**63 <= x < 2**63:  # (JAX takes no integer beyond 64 bits)
+        x = float(x)
+    if not isinstance(x, (jax.Array, jax.core.Tracer)):  # JAX would cast a float beyond its float to inf
+        top = float(jnp.finfo(jnp.result_type(float)).max)
+        with np.errstate(invalid="ignore"):
+            if np.any(np.isfinite(np.asarray(x, dtype=float)) & (np.abs(np.asarray(x, dtype=float)) > top)):
+                raise InputError(f"x overflows {jnp.result_type(float)}, JAX's float (jax_enable_x64 is off).")
     return _sincos(x)
 
 

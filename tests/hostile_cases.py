@@ -411,7 +411,6 @@ API_REFUSALS = [
     ("simulate(P, 'full', t_final=0.01, board=Board(control_period=1e-3, sensor_period=0.02))",
      "sensor_period=0.02 s is not shorter than the run"),
     ("simulate(P, 'full', t_final=0.01, board=Board(control_period=0.01))", "control_period=0.01 s is not shorter"),
-    ("sincos(2**1000)", "an integer of 302 digits"),
     ("simulate(P.replace(w_edge=1e-4), t_final=3.98, dt=1e-3, save_every=41)", "does not divide"),
     ("simulate(P, t_final=0.0995, dt=1e-3)", "whole number of steps"),
     ("sweep(P, {'w_f': [2000.0, 1e-320]}, model='full', t_final=0.01)", "w_f"),

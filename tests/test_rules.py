@@ -494,6 +494,25 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
         with pytest.raises(InputError, match="t overflows float32"):
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
+@pytest.mark.parametrize("expr", ["sincos(1e39)", "combined_force_control(P, 1e39, 0.0, 0.0, 0.0)",
+                                  "reduced_normal_rate(P, -1e39, 0.0, 0.0, 1.0, 0.0, 0.0)"])
+def test_rule5_a_physics_argument_beyond_float32_is_refused_where_jax_computes_in_float32(expr):
+    from helpers import enable_x64
+
+    with enable_x64(False):
+        ns = {n: getattr(cfc_jax, n) for n in cfc_jax.__all__}
+        ns["P"] = cfc_jax.paper_params()
+        with pytest.raises(InputError, match="overflows float32"):
+            eval(expr, ns)
+
+
+def test_rule2_an_integer_beyond_64_bits_is_a_real_number():
+    p = cfc_jax.paper_params()
+    assert float(p.replace(k_k=10**20).k_k) == 1e20
+    s, c = cfc_jax.sincos(2**70)  # (taken as 2.0**70; beyond the range sincos is accurate in)
+    assert np.isfinite(float(s)) and float(s) ** 2 + float(c) ** 2 == pytest.approx(1.0, abs=1e-9)
+
+
 @pytest.mark.parametrize("weights, said", [(dict(w_F=1e39), "w_F = 1e+39 overflows float32"),
                                            (dict(w_xi=1e-46), "w_xi = 1e-46 computes as 0 in float32")])
 def test_rule5_a_cost_weight_beyond_float32_is_refused_where_jax_computes_in_float32(weights, said):

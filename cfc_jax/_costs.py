@@ -143,6 +143,19 @@ def check_names(names, what):
             raise InputError(f"{what} names an unknown field {g!r}." + suggest(g, ARRAY_FIELDS))
 
 
+def check_cost_value(c):
+    """A cost function's value: one real floating-point number per run (a bool, a complex
+    number or anything else is refused while tracing, naming what came back)."""
+    if type(c) in (float, int):  # a constant: a number all the same
+        c = jnp.asarray(float(c))
+    dtype = getattr(c, "dtype", None)
+    if dtype is None or not jnp.issubdtype(dtype, jnp.floating) or np.shape(c) != ():
+        got = type(c).__name__ if dtype is None else f"{dtype} of shape {np.shape(c)}"
+        raise InputError(f"cost must return a scalar: one real floating-point number per run (a jnp float), got "
+                         f"{got}; a comparison is a bool (use jnp.where), a sum over a batch has a shape.")
+    return c
+
+
 def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost=None, board=None, key_impl=None,
               checkpoint=True):
     """``loss(log_gains, exclude, params, scenarios, cost) -> (objective, (aggregate,
@@ -168,7 +181,7 @@ def make_loss(gains, model, t_final, dt, save_every, aggregate, cvar_alpha, cost
             with checked_beforehand():  # (plan_optimize checked the scenarios' values)
                 r = simulate(q, model=model, t_final=t_final, dt=dt, save_every=save_every, check_stability=False,
                              key=key, checkpoint=checkpoint, board=board)
-            c = cost(r)
+            c = check_cost_value(cost(r))
             return jnp.where(r.diverged, 0.0, c), r.diverged
 
         if scen:

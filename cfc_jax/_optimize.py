@@ -629,6 +629,8 @@ class _Programs:
             out = jax.eval_shape(lambda x: self.loss(x, jnp.zeros((n,), bool), *self.args), jnp.zeros(len(plan.gains)))
         except TypeError as e:
             raise InputError(f"cost must map a Rollout to a scalar: {str(e).strip().splitlines()[0]}") from None
+        except InputError as e:  # (raised while tracing: JAX appends a note on its frames)
+            raise InputError(str(e).strip().splitlines()[0]) from None
         if out[1][1].shape != (n,):
             raise InputError(f"cost must return a scalar, got shape {out[1][1].shape[1:]} per scenario.")
 

@@ -417,6 +417,10 @@ API_REFUSALS = [
     ("sweep(P, {'k_FP': [1.0, 1e306]}, t_final=0.01, check_stability=False)", "k_FP * k_e"),
     ("sweep(P, {'k_FP': [1.0, 1e150], 'k_e': [1e3, 1e150]}, t_final=0.01, check_stability=False)", "k_FP * k_e"),
     ("P.replace(k_P=1e-320)", "give a larger value"),
+    ("optimize_gains(P, lambda r: r.xi[-1] > 0, steps=1, t_final=0.05)", "got bool"),
+    ("optimize_gains(P, lambda r: jax.lax.complex(r.xi[-1], 0.0), steps=1, t_final=0.05)", "got complex128"),
+    ("optimize_gains(P, lambda r: None, steps=1, t_final=0.05)", "got NoneType"),
+    ("optimize_gains(P, lambda r: r.xi, steps=1, t_final=0.05)", "of shape"),
 ]
 
 # ------------------------------------------------------------------ rule 6: under tracing

@@ -257,6 +257,8 @@ def rollout_metrics(p: Params, *, model: str, integrator: str, dt: float, n_seg:
     real_dtype("dt", dt)
     if is_concrete(dt) and not (np.all(np.isfinite(np.asarray(dt))) and np.all(np.asarray(dt) > 0)):
         raise InputError(f"dt must be a finite number of seconds > 0, got {dt!r}.")
+    if is_concrete(dt) and np.any(np.abs(np.asarray(dt, dtype=float)) > float(jnp.finfo(jnp.result_type(float)).max)):
+        raise InputError(f"dt={dt!r} s overflows {jnp.result_type(float)}, JAX's float (jax_enable_x64 is off).")
     n_seg, save_every = whole_number("n_seg", n_seg, 1), whole_number("save_every", save_every, 1)
     ts, xi, sig, acc, bad, t_bad = _metrics_scan(p, model=model, integrator=integrator, dt=dt, n_seg=n_seg,
                                                  save_every=save_every, sampling=sampling, counts=counts, key=key)

@@ -495,6 +495,7 @@ def test_rule5_a_number_beyond_float32_is_refused_where_jax_computes_in_float32(
             cfc_jax.closed_form(cfc_jax.paper_params(), t)
 
 @pytest.mark.parametrize("expr", ["sincos(1e39)", "combined_force_control(P, 1e39, 0.0, 0.0, 0.0)",
+                                  "rollout_metrics(P, model='reduced', integrator='rk4', dt=1e39, n_seg=2, save_every=1)",
                                   "reduced_normal_rate(P, -1e39, 0.0, 0.0, 1.0, 0.0, 0.0)"])
 def test_rule5_a_physics_argument_beyond_float32_is_refused_where_jax_computes_in_float32(expr):
     from helpers import enable_x64

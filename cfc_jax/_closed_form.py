@@ -92,7 +92,9 @@ def _mismatch(p: Params):
     return p.k_e_error / (1.0 + p.k_e_error)
 
 
-def _regimes(p: Params, h, F_bias=0.0):
+def regimes(p: Params, h, F_bias=0.0):
+    """``((a, b, c) in contact, (a, b, c) off contact)``: the reduced normal loop ``c xi' + a xi = b``
+    in each regime (eqs 53, 61), at a defect of depth ``h`` [m] with a residual force ``F_bias`` [N]."""
     K = p.k_FP * p.k_e + p.k_k
     contact = (K, p.k_FP * p.k_e * h + p.k_FP * p.F_end * _mismatch(p) + F_bias, p.k_FV * p.k_e + p.k_c)
     free = (p.k_k, p.k_FP * p.F_end + F_bias, p.k_c)
@@ -176,7 +178,7 @@ def steady_state(p: Params, h=None, F_bias=0.0) -> SteadyState:
     steady state (``xi`` drifts at ``k_FP F_end / k_c``): ``xi`` and ``tau`` are returned infinite.
     """
     h = p.h if h is None else h
-    (aC, bC, cC), (aN, bN, cN) = _regimes(p, h, F_bias)
+    (aC, bC, cC), (aN, bN, cN) = regimes(p, h, F_bias)
     in_contact = contact_margin(p, h, F_bias) <= 0
     xi_C = bC / aC
     safe_aN = jnp.where(aN > 0, aN, 1.0)
@@ -227,7 +229,7 @@ def _response(p: Params, h, xi_init):
     # regime at the start, the regimes before/after the (single) switch, and its time
     xi0 = xi_0(p)
     xi_b = h - xi0
-    regC, regN = _regimes(p, h)
+    regC, regN = regimes(p, h)
     d0 = xi_init - xi_b
     start_in = jnp.where(d0 == 0, contact_margin(p, h) < 0, d0 < 0)
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from . import _closed_loop, _compile
 from ._checks import InputError, check_choice, is_concrete, real_dtype, real_number, whole_number
+from ._closed_form import regimes
 from ._environment import in_defect
 from ._integrators import INTEGRATORS, staged
 from ._params import Params, check_one_set
@@ -108,9 +109,8 @@ def _init_accumulators(sig) -> PackedAccumulators:
     z = jnp.zeros_like(sig["xi"])
     # what depends on c_tau and time only starts (and, for most grids, stays) unbatched
     u = jnp.zeros_like(sig["c_tau"])
-    e = jnp.zeros_like(sig["c_tau"])
     return _pack(Accumulators(u, z, z, z, z, u + jnp.inf, z + jnp.inf, z - jnp.inf, z + jnp.inf, z - jnp.inf, u, z,
-                              e + jnp.inf, e - jnp.inf))
+                              u + jnp.inf, u - jnp.inf))
 
 
 def _defect_step(t, sig, c: PackedAccumulators) -> PackedAccumulators:
@@ -318,9 +318,8 @@ def settle_bands(F_end, k_e, F_abs, xi_abs, rtol=SETTLED_RTOL):
 def slow_time_constant(p: Params, in_contact):
     """[s] The normal loop's time constant (eqs 53, 61: ``c / a`` of ``c xi' + a xi = b``) in
     contact or off it; infinite off contact without a virtual spring (``k_k = 0``: xi drifts)."""
-    k_e = p.k_e
-    a = jnp.where(in_contact, p.k_FP * k_e + p.k_k, p.k_k)
-    c = jnp.where(in_contact, p.k_FV * k_e + p.k_c, p.k_c)
+    (a_on, _, c_on), (a_off, _, c_off) = regimes(p, 0.0)
+    a, c = jnp.where(in_contact, a_on, a_off), jnp.where(in_contact, c_on, c_off)
     return jnp.where(a > 0, c / jnp.where(a > 0, a, 1.0), jnp.inf)
 
 
@@ -329,8 +328,8 @@ def drift_left(spread, window, tau):
     ``window`` [s] over which it moved by ``spread``: ``spread / (exp(window / tau) - 1)``.
     A band test alone calls a slow approach (``tau`` = 40 s, a 1 s window: 2.5 % of what is
     left moves in the window) at rest; this is what is left."""
-    moved = jnp.expm1(window / tau)
-    return jnp.where(spread == 0, 0.0, spread / jnp.where(moved > 0, moved, 1.0) + jnp.where(moved > 0, 0.0, jnp.inf))
+    moved = jnp.expm1(window / tau)  # (0 for tau = inf: a drift, never at rest)
+    return jnp.where(spread == 0, 0.0, jnp.where(moved > 0, spread / jnp.where(moved > 0, moved, 1.0), jnp.inf))
 
 
 

@@ -18,8 +18,9 @@ import numpy as np
 
 from . import _closed_loop
 from ._checks import InputError, check_choice, is_concrete, mem_available, seconds, whole_number
+from ._closed_form import contact_margin, regimes
 from ._io import CfcWarning
-from ._params import ARRAY_FIELDS, Params, check_one_set, check_params
+from ._params import ARRAY_FIELDS, Params, check_one_set, check_params, xi_0
 from ._stability import max_stable_dt
 from ._trajectory import desired_tangential
 
@@ -118,20 +119,18 @@ def contact_step(ps, model: str) -> tuple[float, str]:
         return math.inf, ""
     best, why = math.inf, ""
     for p in ps:
-        k_e, F_end, k_FP, k_FV, k_k, k_c, e = (float(getattr(p, k)) for k in (
-            "k_e", "F_end", "k_FP", "k_FV", "k_k", "k_c", "k_e_error"))
+        k_e, F_end = float(p.k_e), float(p.F_end)
         if float(p.eps_contact) > 0 or F_end == 0:
             continue
-        xi0 = F_end / (k_e * (1.0 + e))  # xi_0 = F_end / k_e_hat
+        xi0 = float(xi_0(p))
         # the start, and the bottom of a defect below it where the tool comes to rest in contact
         # (contact_margin <= 0; elsewhere the first-order loop does not reach the bottom)
         hs = {0.0}
-        if float(p.h) < 0 and xi0 * (k_FP * k_e + k_k) - k_k * float(p.h) + k_FP * F_end * e / (1.0 + e) <= 0:
+        if float(p.h) < 0 and float(contact_margin(p, p.h)) <= 0:
             hs.add(float(p.h))
         for h in hs:
             xi_b = h - xi0
-            v_off = (k_FP * F_end - k_k * xi_b) / k_c
-            v_on = (k_FP * k_e * h + k_FP * F_end * e / (1.0 + e) - (k_FP * k_e + k_k) * xi_b) / (k_FV * k_e + k_c)
+            v_on, v_off = (float((b - a * xi_b) / c) for a, b, c in regimes(p, h))
             jump = v_on - v_off  # (> 0: the surface slows a tool that was moving into it)
             if v_off >= 0 or jump <= 0:
                 continue
